@@ -1,0 +1,1 @@
+"""ROS 2 grounder node, message conversion and bag tools."""

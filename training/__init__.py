@@ -1,0 +1,1 @@
+"""Data, simulator, losses, checkpoints and the train/evaluate/benchmark CLIs."""

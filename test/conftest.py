@@ -45,3 +45,18 @@ def ros_env() -> dict:
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["ROS_DOMAIN_ID"] = os.environ["ROS_DOMAIN_ID"]
     return env
+
+
+@pytest.fixture(scope="session")
+def sim_dataroot(tmp_path_factory) -> Path:
+    """A small embedded nuScenes-format dataroot (40 train / 10 val), generated once per session."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    if importlib.util.find_spec("training.sim.__main__") is None:
+        pytest.skip("the simulator (python -m training.sim) is not available yet")
+    out = tmp_path_factory.mktemp("sim") / "dataroot"
+    subprocess.run([sys.executable, "-m", "training.sim", "--out", str(out), "--train", "40", "--val", "10"],
+                   check=True, cwd=REPO, timeout=600)
+    return out

@@ -243,6 +243,14 @@ def _check_pair(a, b, paired: bool):
     return a.to(dtype), b.to(dtype)
 
 
+def _paired_chunked(a: torch.Tensor, b: torch.Tensor, three_d: bool) -> torch.Tensor:
+    if a.shape[0] <= _PAIR_CHUNK:
+        return _paired_iou(a, b, three_d)
+    # chunks of pairs, only to bound memory
+    return torch.cat([_paired_iou(a[i:i + _PAIR_CHUNK], b[i:i + _PAIR_CHUNK], three_d)
+                      for i in range(0, a.shape[0], _PAIR_CHUNK)])
+
+
 def _pairwise(a: torch.Tensor, b: torch.Tensor, three_d: bool) -> torch.Tensor:
     n, m = a.shape[0], b.shape[0]
     out = torch.zeros(n, m, dtype=a.dtype, device=a.device)
@@ -269,7 +277,7 @@ def bev_iou(a, b):
 def bev_iou_paired(a, b):
     """Rotated BEV IoU of a[i] with b[i]: (N, 7), (N, 7) -> (N,)."""
     a, b = _check_pair(a, b, paired=True)
-    return _paired_iou(a, b, three_d=False)
+    return _paired_chunked(a, b, three_d=False)
 
 
 @_numpy_compatible
@@ -283,7 +291,7 @@ def iou3d(a, b):
 def iou3d_paired(a, b):
     """3D IoU of a[i] with b[i]: (N, 7), (N, 7) -> (N,)."""
     a, b = _check_pair(a, b, paired=True)
-    return _paired_iou(a, b, three_d=True)
+    return _paired_chunked(a, b, three_d=True)
 
 
 @_numpy_compatible

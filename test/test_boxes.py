@@ -212,3 +212,15 @@ def test_gpu_matches_cpu():
     for fn in (B.bev_iou, B.iou3d, B.bev_iou_paired, B.iou3d_paired):
         assert torch.allclose(fn(a.cuda(), b.cuda()).cpu(), fn(a, b), atol=1e-4)
     assert torch.equal(B.points_in_boxes(a.cuda(), b.cuda()).cpu(), B.points_in_boxes(a, b))
+
+
+def test_chunked_evaluation_matches_unchunked(monkeypatch):
+    """Large inputs are split into chunks only to bound memory: results must not change."""
+    gen = torch.Generator().manual_seed(1)
+    a = torch.cat([torch.rand(40, 3, generator=gen) * 5, torch.rand(40, 3, generator=gen) * 3 + 0.5,
+                   torch.rand(40, 1, generator=gen) * 6], dim=1).double()
+    b = a.flip(0) + 0.2
+    full = (B.iou3d(a, b), B.bev_iou_paired(a, b))
+    monkeypatch.setattr(B, "_PAIR_CHUNK", 7)
+    assert torch.equal(B.iou3d(a, b), full[0]) and torch.equal(B.bev_iou_paired(a, b), full[1])
+    assert (full[0] > 0).sum() > 40  # overlapping pairs exist, so the comparison means something

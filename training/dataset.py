@@ -1,0 +1,407 @@
+"""Talk2Car commands on a nuScenes dataroot, in the LiDAR frame (the one data path).
+
+Talk2Car gives each referred box in the CAM_FRONT camera frame. As in the MSSG paper it is taken
+camera -> ego (camera timestamp) -> global -> ego (LiDAR timestamp) -> LIDAR_TOP of the same sample,
+with the devkit's ``Box`` and pyquaternion, so the result can be cross-checked against the
+``box_token`` sample_annotation taken global -> LiDAR (:func:`lidar_box_both_ways`).
+
+All calibration is resolved once in the constructor (per LiDAR keyframe, shared by the commands on
+it), so ``__getitem__`` is one ``.pcd.bin`` read (plus past sweeps), a vectorised frustum test and,
+optionally, one JPEG decode.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+import torch
+from nuscenes.nuscenes import NuScenes
+from nuscenes.utils.geometry_utils import transform_matrix
+from PIL import Image
+from pyquaternion import Quaternion
+
+from models.boxes import from_nuscenes_box
+from training.sample import GroundingSample
+from training.talk2car import Talk2CarCommand, load_commands, split_by_super_class
+
+log = logging.getLogger(__name__)
+
+LIDAR_CHANNEL = "LIDAR_TOP"
+CAMERA_CHANNEL = "CAM_FRONT"
+LIDAR_COLUMNS = 5  # x, y, z, intensity, ring
+# Past-sweep points this close to the sensor (|x| and |y| below it, as the devkit's remove_close)
+# hit the ego car itself; CenterPoint drops them from the sweeps.
+SWEEP_MIN_DISTANCE = 1.0
+
+Augment = Callable[[GroundingSample, np.random.Generator], GroundingSample]
+
+
+def find_version(dataroot: str | Path) -> str:
+    """The single ``v1.0-*`` table folder of a nuScenes dataroot (v1.0-mini, v1.0-trainval, v1.0-sim...)."""
+    root = Path(dataroot)
+    if not root.is_dir():
+        raise FileNotFoundError(f"nuScenes dataroot not found: {root}")
+    found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("v1.0-"))
+    if len(found) != 1:
+        raise ValueError(f"nuScenes dataroot {root}: expected exactly one v1.0-* table folder, found "
+                         f"{found or 'none'}; pass the version explicitly")
+    return found[0]
+
+
+def load_nuscenes(dataroot: str | Path, version: Optional[str] = None) -> NuScenes:
+    """Open a dataroot with nuscenes-devkit (version defaults to :func:`find_version`)."""
+    version = version or find_version(dataroot)
+    table_root = Path(dataroot) / version
+    if not table_root.is_dir():
+        raise FileNotFoundError(f"nuScenes tables not found: {table_root} (version {version!r} of dataroot {dataroot})")
+    return NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+
+
+def _sensor_from_ego(nusc: NuScenes, sd: dict) -> np.ndarray:
+    cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    return transform_matrix(cs["translation"], Quaternion(cs["rotation"]), inverse=True)
+
+
+def _global_from_sensor(nusc: NuScenes, sd: dict) -> np.ndarray:
+    """sensor -> ego (at the sample_data's own timestamp) -> global."""
+    cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    pose = nusc.get("ego_pose", sd["ego_pose_token"])
+    return (transform_matrix(pose["translation"], Quaternion(pose["rotation"]))
+            @ transform_matrix(cs["translation"], Quaternion(cs["rotation"])))
+
+
+def _sensor_from_global(nusc: NuScenes, sd: dict) -> np.ndarray:
+    pose = nusc.get("ego_pose", sd["ego_pose_token"])
+    return _sensor_from_ego(nusc, sd) @ transform_matrix(pose["translation"], Quaternion(pose["rotation"]),
+                                                         inverse=True)
+
+
+def command_sample_data(nusc: NuScenes, command: Talk2CarCommand) -> tuple[dict, dict]:
+    """(CAM_FRONT sample_data, LIDAR_TOP sample_data of the same sample) of a command."""
+    where = f"command {command.command_token}"
+    try:
+        cam_sd = nusc.get("sample_data", command.cam_token)
+    except KeyError:
+        raise KeyError(f"{where}: CAM_FRONT sample_data {command.cam_token} is not in "
+                       f"{nusc.dataroot}/{nusc.version}") from None
+    if cam_sd.get("channel") != CAMERA_CHANNEL:
+        raise ValueError(f"{where}: sample_data {command.cam_token} is {cam_sd.get('channel')}, not {CAMERA_CHANNEL}")
+    sample = nusc.get("sample", cam_sd["sample_token"])
+    if LIDAR_CHANNEL not in sample["data"]:
+        raise KeyError(f"{where}: sample {sample['token']} has no {LIDAR_CHANNEL} sample_data")
+    return cam_sd, nusc.get("sample_data", sample["data"][LIDAR_CHANNEL])
+
+
+def _box_to_lidar_from_global(nusc: NuScenes, box, lidar_sd: dict):
+    pose = nusc.get("ego_pose", lidar_sd["ego_pose_token"])
+    cs = nusc.get("calibrated_sensor", lidar_sd["calibrated_sensor_token"])
+    box.translate(-np.asarray(pose["translation"]))
+    box.rotate(Quaternion(pose["rotation"]).inverse)
+    box.translate(-np.asarray(cs["translation"]))
+    box.rotate(Quaternion(cs["rotation"]).inverse)
+    return box
+
+
+def command_box_in_lidar(nusc: NuScenes, command: Talk2CarCommand,
+                         sample_data: Optional[tuple[dict, dict]] = None) -> np.ndarray:
+    """The command's camera-frame box in LIDAR_TOP, by the paper's chain: (7,) float64."""
+    cam_sd, lidar_sd = sample_data or command_sample_data(nusc, command)
+    box = command.camera_box()
+    cs = nusc.get("calibrated_sensor", cam_sd["calibrated_sensor_token"])
+    pose = nusc.get("ego_pose", cam_sd["ego_pose_token"])
+    box.rotate(Quaternion(cs["rotation"]))      # camera -> ego at the camera timestamp
+    box.translate(np.asarray(cs["translation"]))
+    box.rotate(Quaternion(pose["rotation"]))    # -> global
+    box.translate(np.asarray(pose["translation"]))
+    return from_nuscenes_box(_box_to_lidar_from_global(nusc, box, lidar_sd))
+
+
+def annotation_box_in_lidar(nusc: NuScenes, box_token: str, lidar_sd: dict) -> np.ndarray:
+    """A sample_annotation (global frame) in the LIDAR_TOP frame of ``lidar_sd``: (7,) float64."""
+    return from_nuscenes_box(_box_to_lidar_from_global(nusc, nusc.get_box(box_token), lidar_sd))
+
+
+def lidar_box_both_ways(nusc: NuScenes, command: Talk2CarCommand) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """(camera-chain box, box_token annotation box) in LIDAR_TOP; the second is None when the
+    dataroot lacks that annotation. Both are (7,) float64; they should agree to float precision."""
+    sample_data = command_sample_data(nusc, command)
+    from_camera = command_box_in_lidar(nusc, command, sample_data)
+    if command.box_token is None:
+        return from_camera, None
+    try:
+        nusc.get("sample_annotation", command.box_token)
+    except KeyError:
+        return from_camera, None
+    return from_camera, annotation_box_in_lidar(nusc, command.box_token, sample_data[1])
+
+
+def read_lidar_points(path: str | Path, token: str) -> np.ndarray:
+    """A nuScenes ``.pcd.bin`` as float32 (N, 5): x, y, z, intensity, ring (the devkit drops the ring)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"LiDAR file not found: {path} (sample_data {token})")
+    raw = np.fromfile(path, dtype=np.float32)
+    if raw.size % LIDAR_COLUMNS:
+        raise ValueError(f"LiDAR file {path} (sample_data {token}) holds {raw.size} floats, "
+                         f"not a multiple of {LIDAR_COLUMNS} (x, y, z, intensity, ring)")
+    return raw.reshape(-1, LIDAR_COLUMNS)
+
+
+def read_image(path: str | Path, token: str) -> np.ndarray:
+    """A camera image as uint8 (H, W, 3) RGB."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"camera image not found: {path} (sample_data {token})")
+    with Image.open(path) as image:
+        return np.asarray(image.convert("RGB"), dtype=np.uint8)
+
+
+def project_to_image(points: np.ndarray, lidar2cam: np.ndarray, intrinsic: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """LiDAR-frame xyz (N, >=3) -> (pixel uv (N, 2), camera depth (N,)); uv is meaningless where depth <= 0."""
+    xyz = np.asarray(points, dtype=np.float64)[:, :3]
+    cam = xyz @ lidar2cam[:3, :3].T + lidar2cam[:3, 3]
+    depth = cam[:, 2]
+    pix = cam @ np.asarray(intrinsic, dtype=np.float64).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = pix[:, :2] / depth[:, None]
+    return uv, depth
+
+
+def front_camera_mask(points: np.ndarray, lidar2cam: np.ndarray, intrinsic: np.ndarray,
+                      image_size: tuple[int, int]) -> np.ndarray:
+    """Points that project inside the image (width, height) with positive depth: bool (N,)."""
+    uv, depth = project_to_image(points, lidar2cam, intrinsic)
+    width, height = image_size
+    with np.errstate(invalid="ignore"):
+        return ((depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height))
+
+
+@dataclass(frozen=True)
+class _Sweep:
+    token: str
+    path: Path
+    key_from_sweep: np.ndarray  # (4, 4): sweep LiDAR frame -> keyframe LiDAR frame
+    time_lag: float             # seconds before the keyframe
+
+
+@dataclass(frozen=True)
+class _Keyframe:
+    """Everything a sample needs from the tables, resolved once per LiDAR keyframe."""
+
+    sample_token: str
+    lidar_token: str
+    cam_token: str
+    timestamp: int
+    lidar_path: Path
+    image_path: Path
+    image_size: tuple[int, int]  # width, height
+    cam_intrinsic: np.ndarray
+    lidar2cam: np.ndarray
+    sweeps: tuple[_Sweep, ...]
+
+
+class Talk2CarDataset(torch.utils.data.Dataset):
+    """Talk2Car v1.1 commands on a nuScenes dataroot, as :class:`GroundingSample` in the LiDAR frame.
+
+    ``commands`` is a command file path or a list of :class:`Talk2CarCommand`. Commands whose object
+    maps to no detection super class are dropped (``dropped`` counts them). ``n_sweeps`` past sweeps
+    are motion-compensated into the keyframe and a time-lag channel (s) is appended, as CenterPoint
+    does (a scene's first frames simply have fewer). ``augment(sample, rng)`` runs in
+    ``__getitem__``; with ``seed`` the rng depends only on (seed, epoch, index) — see
+    :meth:`set_epoch` — otherwise it is freshly seeded from the OS on each call.
+    """
+
+    def __init__(self, dataroot: str | Path, commands: str | Path | Sequence[Talk2CarCommand],
+                 version: Optional[str] = None, nusc: Optional[NuScenes] = None,
+                 front_camera_filter: bool = True, load_image: bool = False, n_sweeps: int = 0,
+                 augment: Optional[Augment] = None, seed: Optional[int] = None):
+        if not isinstance(n_sweeps, int) or n_sweeps < 0:
+            raise ValueError(f"n_sweeps must be a non-negative int, got {n_sweeps!r}")
+        if augment is not None and not callable(augment):
+            raise TypeError(f"augment must be a callable (sample, rng) -> sample, got {type(augment).__name__}")
+        self.dataroot = Path(dataroot)
+        self.nusc = nusc if nusc is not None else load_nuscenes(dataroot, version)
+        self.version = self.nusc.version
+        source = commands if isinstance(commands, (str, Path)) else "<list>"
+        all_commands = load_commands(commands) if isinstance(commands, (str, Path)) else list(commands)
+        self.commands, dropped = split_by_super_class(all_commands)
+        self.dropped = len(dropped)
+        self.dropped_commands = dropped
+        log.info("%s: kept %d of %d commands; dropped %d whose object maps to no detection class (%s)",
+                 source, len(self.commands), len(all_commands), self.dropped,
+                 ", ".join(sorted({c.obj_name for c in dropped})) or "none")
+        self.front_camera_filter = front_camera_filter
+        self.load_image = load_image
+        self.n_sweeps = n_sweeps
+        self.augment = augment
+        self.seed = seed
+        self.epoch = 0
+
+        keyframes: dict[str, _Keyframe] = {}
+        self._keyframes: list[_Keyframe] = []
+        boxes = []
+        for command in self.commands:
+            cam_sd, lidar_sd = command_sample_data(self.nusc, command)
+            if lidar_sd["token"] not in keyframes:
+                keyframes[lidar_sd["token"]] = self._resolve_keyframe(cam_sd, lidar_sd)
+            self._keyframes.append(keyframes[lidar_sd["token"]])
+            boxes.append(command_box_in_lidar(self.nusc, command, (cam_sd, lidar_sd)))
+        self.boxes = np.array(boxes, dtype=np.float64).reshape(-1, 7)  # LiDAR frame, full precision
+        self.categories = [c.super_class for c in self.commands]
+        self._index = {c.command_token: i for i, c in enumerate(self.commands)}
+
+    def _resolve_keyframe(self, cam_sd: dict, lidar_sd: dict) -> _Keyframe:
+        nusc = self.nusc
+        cs = nusc.get("calibrated_sensor", cam_sd["calibrated_sensor_token"])
+        intrinsic = np.asarray(cs["camera_intrinsic"], dtype=np.float64)
+        if intrinsic.shape != (3, 3):
+            raise ValueError(f"calibrated_sensor {cs['token']} of CAM_FRONT sample_data {cam_sd['token']} has "
+                             f"camera_intrinsic of shape {intrinsic.shape}, expected (3, 3)")
+        image_path = self.dataroot / cam_sd["filename"]
+        width, height = cam_sd.get("width") or 0, cam_sd.get("height") or 0
+        if not (width and height):  # tables without image sizes: read the JPEG header only
+            if not image_path.is_file():
+                raise FileNotFoundError(f"camera image not found: {image_path} (sample_data {cam_sd['token']})")
+            with Image.open(image_path) as image:
+                width, height = image.size
+        lidar_from_global = _sensor_from_global(nusc, lidar_sd)
+        sweeps = []
+        sd = lidar_sd
+        for _ in range(self.n_sweeps):
+            if not sd["prev"]:
+                break
+            sd = nusc.get("sample_data", sd["prev"])
+            sweeps.append(_Sweep(sd["token"], self.dataroot / sd["filename"],
+                                 lidar_from_global @ _global_from_sensor(nusc, sd),
+                                 1e-6 * (lidar_sd["timestamp"] - sd["timestamp"])))
+        return _Keyframe(
+            sample_token=lidar_sd["sample_token"], lidar_token=lidar_sd["token"], cam_token=cam_sd["token"],
+            timestamp=int(lidar_sd["timestamp"]), lidar_path=self.dataroot / lidar_sd["filename"],
+            image_path=image_path, image_size=(int(width), int(height)), cam_intrinsic=intrinsic,
+            lidar2cam=_sensor_from_global(nusc, cam_sd) @ _global_from_sensor(nusc, lidar_sd),
+            sweeps=tuple(sweeps))
+
+    def __len__(self) -> int:
+        return len(self.commands)
+
+    def index_of(self, command_token: str) -> int:
+        try:
+            return self._index[command_token]
+        except KeyError:
+            raise KeyError(f"command_token {command_token} is not in this dataset") from None
+
+    def image_path(self, index: int) -> Path:
+        """The CAM_FRONT image file of a command (it may be absent from a dataroot without images)."""
+        return self._keyframes[index].image_path
+
+    def set_epoch(self, epoch: int) -> None:
+        """Reseed the augmentation for a new epoch (only matters when ``seed`` is set)."""
+        self.epoch = int(epoch)
+
+    def _rng(self, index: int) -> np.random.Generator:
+        if self.seed is None:
+            return np.random.default_rng()
+        return np.random.default_rng((self.seed, self.epoch, index))
+
+    def load_points(self, index: int) -> np.ndarray:
+        """The keyframe's points (+ past sweeps and time lag), LiDAR frame, before any filter."""
+        try:
+            return self._read_points(self._keyframes[index])
+        except FileNotFoundError as exc:
+            raise FileNotFoundError(f"{exc}, needed by command {self.commands[index].command_token}") from None
+
+    def _read_points(self, key: _Keyframe) -> np.ndarray:
+        points = read_lidar_points(key.lidar_path, key.lidar_token)
+        if self.n_sweeps == 0:
+            return points
+        parts = [np.hstack([points, np.zeros((len(points), 1), np.float32)])]
+        for sweep in key.sweeps:
+            raw = read_lidar_points(sweep.path, sweep.token)
+            raw = raw[~((np.abs(raw[:, 0]) < SWEEP_MIN_DISTANCE) & (np.abs(raw[:, 1]) < SWEEP_MIN_DISTANCE))]
+            xyz = raw[:, :3] @ sweep.key_from_sweep[:3, :3].T + sweep.key_from_sweep[:3, 3]
+            lag = np.full((len(raw), 1), sweep.time_lag)
+            parts.append(np.hstack([xyz, raw[:, 3:], lag]).astype(np.float32))
+        return np.concatenate(parts, axis=0)
+
+    def __getitem__(self, index: int) -> GroundingSample:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} commands")
+        index %= len(self)
+        command, key = self.commands[index], self._keyframes[index]
+        points = self.load_points(index)
+        if self.front_camera_filter:
+            points = points[front_camera_mask(points, key.lidar2cam, key.cam_intrinsic, key.image_size)]
+        image = None
+        if self.load_image:
+            try:
+                image = read_image(key.image_path, key.cam_token)
+            except FileNotFoundError as exc:
+                raise FileNotFoundError(f"{exc}, needed by command {command.command_token}") from None
+        sample = GroundingSample(
+            command_token=command.command_token, command=command.command, points=points,
+            box=self.boxes[index].astype(np.float32), category=self.categories[index], tags=list(command.tags),
+            sample_token=key.sample_token, lidar_token=key.lidar_token, cam_token=key.cam_token,
+            timestamp=key.timestamp, image=image, cam_intrinsic=key.cam_intrinsic.copy(),
+            lidar2cam=key.lidar2cam.copy(), aug=np.eye(4))
+        if self.augment is not None:
+            sample = self.augment(sample, self._rng(index))
+        return sample
+
+
+class GlobalScaleTranslate:
+    """The paper's only augmentation: one global scale and translation of the whole scene.
+
+    Points and the GT box move together (centre scaled and translated, size scaled, yaw kept); the
+    4x4 applied is composed into ``sample.aug`` so the image branch can undo it. Optional mirror
+    flips and a global rotation (off by default) are recorded in the same matrix. A mirror flip
+    swaps left and right, which contradicts commands such as "the car on the right": keep it off
+    for grounding unless the commands are rewritten too.
+    """
+
+    def __init__(self, scale_range=(0.95, 1.05), translate_std=(0.2, 0.2, 0.2), rotation_range=(0.0, 0.0),
+                 flip_x_prob: float = 0.0, flip_y_prob: float = 0.0):
+        self.scale_range = tuple(float(v) for v in scale_range)
+        self.translate_std = tuple(float(v) for v in translate_std)
+        self.rotation_range = tuple(float(v) for v in rotation_range)
+        if len(self.scale_range) != 2 or not 0 < self.scale_range[0] <= self.scale_range[1]:
+            raise ValueError(f"scale_range must be (low, high) with 0 < low <= high, got {scale_range!r}")
+        if len(self.translate_std) != 3 or min(self.translate_std) < 0:
+            raise ValueError(f"translate_std must be three non-negative std devs (m), got {translate_std!r}")
+        if len(self.rotation_range) != 2 or self.rotation_range[0] > self.rotation_range[1]:
+            raise ValueError(f"rotation_range must be (low, high) in radians, got {rotation_range!r}")
+        for name, p in (("flip_x_prob", flip_x_prob), ("flip_y_prob", flip_y_prob)):
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f"{name} must be a probability in [0, 1], got {p!r}")
+        self.flip_x_prob, self.flip_y_prob = float(flip_x_prob), float(flip_y_prob)
+
+    def __repr__(self) -> str:
+        return (f"GlobalScaleTranslate(scale_range={self.scale_range}, translate_std={self.translate_std}, "
+                f"rotation_range={self.rotation_range}, flip_x_prob={self.flip_x_prob}, "
+                f"flip_y_prob={self.flip_y_prob})")
+
+    def sample_matrix(self, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+        """(4x4 transform, scale): mirror flips, then rotation about z, then scale, then translation."""
+        flip = np.diag([-1.0 if rng.random() < self.flip_x_prob else 1.0,   # x -> -x: left/right mirror
+                        -1.0 if rng.random() < self.flip_y_prob else 1.0,   # y -> -y: front/back mirror
+                        1.0, 1.0])
+        angle = rng.uniform(*self.rotation_range)
+        rotation = transform_matrix(rotation=Quaternion(axis=[0.0, 0.0, 1.0], angle=angle))
+        scale = float(rng.uniform(*self.scale_range))
+        matrix = transform_matrix(translation=rng.normal(0.0, self.translate_std)) @ np.diag(
+            [scale, scale, scale, 1.0]) @ rotation @ flip
+        return matrix, scale
+
+    def __call__(self, sample: GroundingSample, rng: np.random.Generator) -> GroundingSample:
+        matrix, scale = self.sample_matrix(rng)
+        points = sample.points.copy()
+        points[:, :3] = (points[:, :3].astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]).astype(np.float32)
+        box = sample.box
+        if box is not None:
+            box = box.astype(np.float64)
+            heading = matrix[:3, :3] @ np.array([np.cos(box[6]), np.sin(box[6]), 0.0])
+            box = np.concatenate([matrix[:3, :3] @ box[:3] + matrix[:3, 3], box[3:6] * scale,
+                                  [np.arctan2(heading[1], heading[0])]])
+        return replace(sample, points=points, box=box, aug=matrix @ sample.aug)

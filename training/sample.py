@@ -1,0 +1,95 @@
+"""The one sample type that flows from the loader to the model and the evaluator, and its batching.
+
+See docs/ARCHITECTURE.md ("The sample"). Everything is in the LiDAR frame of the keyframe; ``aug``
+records the point-cloud augmentation so the image branch can map augmented points back into the
+camera (``lidar2cam @ inv(aug)``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+
+@dataclass
+class GroundingSample:
+    command_token: str
+    command: str
+    points: np.ndarray                              # float32 (N, C): x, y, z, intensity, ring [, time lag]
+    box: Optional[np.ndarray] = None                # float32 (7,) [x, y, z, w, l, h, yaw], LiDAR frame
+    category: Optional[str] = None                  # super class of the referred object
+    tags: list[str] = field(default_factory=list)
+    sample_token: str = ""
+    lidar_token: str = ""
+    cam_token: str = ""
+    timestamp: int = 0                              # LiDAR timestamp, microseconds
+    image: Optional[np.ndarray] = None              # uint8 (H, W, 3) RGB, CAM_FRONT
+    cam_intrinsic: Optional[np.ndarray] = None      # (3, 3)
+    lidar2cam: Optional[np.ndarray] = None          # (4, 4), LiDAR -> CAM_FRONT at their own timestamps
+    aug: np.ndarray = field(default_factory=lambda: np.eye(4))  # (4, 4) augmentation applied to points/box
+
+    def __post_init__(self):
+        where = f"GroundingSample {self.command_token!r}"
+        self.points = np.asarray(self.points)
+        if self.points.ndim != 2 or self.points.shape[1] < 3:
+            raise ValueError(f"{where}: points must be (N, >=3), got {self.points.shape}")
+        if self.points.dtype != np.float32:
+            self.points = self.points.astype(np.float32)
+        if self.box is not None:
+            self.box = np.asarray(self.box, dtype=np.float32)
+            if self.box.shape != (7,):
+                raise ValueError(f"{where}: box must be (7,) [x, y, z, w, l, h, yaw], got {self.box.shape}")
+        if self.image is not None:
+            self.image = np.asarray(self.image)
+            if self.image.ndim != 3 or self.image.shape[2] != 3 or self.image.dtype != np.uint8:
+                raise ValueError(f"{where}: image must be uint8 (H, W, 3), got {self.image.dtype} {self.image.shape}")
+        if self.aug is None:
+            self.aug = np.eye(4)
+        for name, shape in (("cam_intrinsic", (3, 3)), ("lidar2cam", (4, 4)), ("aug", (4, 4))):
+            value = getattr(self, name)
+            if value is not None:
+                value = np.asarray(value, dtype=np.float64)
+                if value.shape != shape:
+                    raise ValueError(f"{where}: {name} must be {shape}, got {value.shape}")
+                setattr(self, name, value)
+        self.tags = list(self.tags)
+
+
+def collate(samples: Sequence[GroundingSample], device=None) -> dict:
+    """Batch samples for the model: ragged point lists, stacked boxes and (when present) images.
+
+    ``gt_boxes`` appears only when every sample has a box; the image keys only when every sample
+    has an image (mixing samples with and without images is an error, the fusion needs all or none).
+    """
+    if len(samples) == 0:
+        raise ValueError("collate needs at least one sample")
+    batch = {
+        "points": [torch.from_numpy(np.ascontiguousarray(s.points, dtype=np.float32)).to(device) for s in samples],
+        "commands": [s.command for s in samples],
+    }
+    if all(s.box is not None for s in samples):
+        batch["gt_boxes"] = torch.from_numpy(np.stack([s.box for s in samples]).astype(np.float32)).to(device)
+    with_image = [s.image is not None for s in samples]
+    if any(with_image):
+        if not all(with_image):
+            missing = [s.command_token for s in samples if s.image is None]
+            raise ValueError(f"collate: some samples have an image and some do not (no image: {missing})")
+        shapes = {s.image.shape for s in samples}
+        if len(shapes) != 1:
+            raise ValueError(f"collate: images differ in size {sorted(shapes)}; resize them before batching")
+        for name in ("cam_intrinsic", "lidar2cam"):
+            lacking = [s.command_token for s in samples if getattr(s, name) is None]
+            if lacking:
+                raise ValueError(f"collate: samples with an image but no {name}: {lacking}")
+        images = torch.from_numpy(np.stack([s.image for s in samples])).to(device)
+        batch["images"] = images.permute(0, 3, 1, 2).float().div_(255.0)
+        batch["cam_intrinsics"] = _stack([s.cam_intrinsic for s in samples], device)
+        batch["lidar2cam"] = _stack([s.lidar2cam for s in samples], device)
+        batch["aug"] = _stack([s.aug for s in samples], device)
+    return batch
+
+
+def _stack(arrays, device) -> torch.Tensor:
+    return torch.from_numpy(np.stack(arrays).astype(np.float32)).to(device)

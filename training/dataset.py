@@ -172,11 +172,21 @@ def project_to_image(points: np.ndarray, lidar2cam: np.ndarray, intrinsic: np.nd
 
 def front_camera_mask(points: np.ndarray, lidar2cam: np.ndarray, intrinsic: np.ndarray,
                       image_size: tuple[int, int]) -> np.ndarray:
-    """Points that project inside the image (width, height) with positive depth: bool (N,)."""
-    uv, depth = project_to_image(points, lidar2cam, intrinsic)
+    """Points that project inside the image (width, height) with positive depth: bool (N,).
+
+    One 3x4 projection and no division (u in [0, W) <=> 0 <= u * depth < W * depth for depth > 0):
+    this runs on every sample, so it must cost about as much as reading the file.
+    """
+    intrinsic = np.asarray(intrinsic, dtype=np.float64)
+    if not np.allclose(intrinsic[2], [0.0, 0.0, 1.0]):
+        raise ValueError(f"camera intrinsic must be a pinhole matrix with last row [0, 0, 1], got {intrinsic.tolist()}")
+    projection = intrinsic @ np.asarray(lidar2cam, dtype=np.float64)[:3]  # (3, 4)
+    pix = np.asarray(points)[:, :3] @ projection[:, :3].T
+    pix += projection[:, 3]
+    depth = pix[:, 2]
     width, height = image_size
-    with np.errstate(invalid="ignore"):
-        return ((depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height))
+    return ((depth > 0) & (pix[:, 0] >= 0) & (pix[:, 0] < width * depth)
+            & (pix[:, 1] >= 0) & (pix[:, 1] < height * depth))
 
 
 @dataclass(frozen=True)

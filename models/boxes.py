@@ -194,10 +194,13 @@ def _bev_intersection_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     u = _cross(qp, r) / safe
     t_tol = 64 * torch.finfo(a.dtype).eps
     hit = nonparallel & (t >= -t_tol) & (t <= 1 + t_tol) & (u >= -t_tol) & (u <= 1 + t_tol)
-    cross_pts = p + t[..., None].clamp(0, 1) * r  # (K, 4, 4, 2)
+    cross_pts = (p + t[..., None].clamp(0, 1) * r).flatten(1, 2)  # (K, 16, 2)
+    # Nearly collinear edges give ill-conditioned t that can land anywhere on the edge: keep an
+    # intersection only if it really is on both boundaries, i.e. inside both boxes within tol.
+    hit = hit.flatten(1, 2) & _inside(cross_pts, ca, tol) & _inside(cross_pts, cb, tol)
 
-    pts = torch.cat([ca, cb, cross_pts.flatten(1, 2)], dim=1)  # (K, 24, 2)
-    valid = torch.cat([a_in_b, b_in_a, hit.flatten(1, 2)], dim=1)  # (K, 24)
+    pts = torch.cat([ca, cb, cross_pts], dim=1)  # (K, 24, 2)
+    valid = torch.cat([a_in_b, b_in_a, hit], dim=1)  # (K, 24)
 
     count = valid.sum(dim=1, keepdim=True)
     weights = valid.to(pts.dtype)
@@ -243,12 +246,23 @@ def _check_pair(a, b, paired: bool):
     return a.to(dtype), b.to(dtype)
 
 
-def _paired_chunked(a: torch.Tensor, b: torch.Tensor, three_d: bool) -> torch.Tensor:
-    if a.shape[0] <= _PAIR_CHUNK:
-        return _paired_iou(a, b, three_d)
-    # chunks of pairs, only to bound memory
-    return torch.cat([_paired_iou(a[i:i + _PAIR_CHUNK], b[i:i + _PAIR_CHUNK], three_d)
-                      for i in range(0, a.shape[0], _PAIR_CHUNK)])
+def _may_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Paired test by circumscribed circles: pairs that fail it certainly have zero BEV overlap."""
+    radius_a = 0.5 * torch.hypot(a[:, 3], a[:, 4])
+    radius_b = 0.5 * torch.hypot(b[:, 3], b[:, 4])
+    distance = torch.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1])
+    return distance <= (radius_a + radius_b) * (1 + 1e-6)
+
+
+def _paired(a: torch.Tensor, b: torch.Tensor, three_d: bool) -> torch.Tensor:
+    """Paired IoU, clipping polygons only for pairs whose footprints can touch (most pairs in a
+    scene are far apart), in chunks of pairs to bound memory."""
+    out = torch.zeros(a.shape[0], dtype=a.dtype, device=a.device)
+    idx = _may_overlap(a, b).nonzero().squeeze(1)
+    for start in range(0, idx.numel(), _PAIR_CHUNK):
+        chunk = idx[start:start + _PAIR_CHUNK]
+        out[chunk] = _paired_iou(a[chunk], b[chunk], three_d).clamp(0, 1)
+    return out
 
 
 def _pairwise(a: torch.Tensor, b: torch.Tensor, three_d: bool) -> torch.Tensor:
@@ -260,7 +274,7 @@ def _pairwise(a: torch.Tensor, b: torch.Tensor, three_d: bool) -> torch.Tensor:
     for start in range(0, n, rows):  # chunks of rows, only to bound memory
         chunk = a[start:start + rows]
         k = chunk.shape[0]
-        out[start:start + k] = _paired_iou(
+        out[start:start + k] = _paired(
             chunk[:, None].expand(k, m, 7).reshape(-1, 7), b[None].expand(k, m, 7).reshape(-1, 7), three_d
         ).view(k, m)
     return out
@@ -277,7 +291,7 @@ def bev_iou(a, b):
 def bev_iou_paired(a, b):
     """Rotated BEV IoU of a[i] with b[i]: (N, 7), (N, 7) -> (N,)."""
     a, b = _check_pair(a, b, paired=True)
-    return _paired_chunked(a, b, three_d=False)
+    return _paired(a, b, three_d=False)
 
 
 @_numpy_compatible
@@ -291,7 +305,7 @@ def iou3d(a, b):
 def iou3d_paired(a, b):
     """3D IoU of a[i] with b[i]: (N, 7), (N, 7) -> (N,)."""
     a, b = _check_pair(a, b, paired=True)
-    return _paired_chunked(a, b, three_d=True)
+    return _paired(a, b, three_d=True)
 
 
 @_numpy_compatible

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from nuscenes.utils.data_classes import Box
 from pyquaternion import Quaternion
@@ -33,8 +33,9 @@ def shapely_ious(a: np.ndarray, b: np.ndarray):
     return bev, iou3d
 
 
-coord = st.floats(-4, 4, allow_nan=False)
-size = st.floats(0.2, 6, allow_nan=False)
+# Simple values make shared edges, equal centres and contained boxes likely, the hard cases for clipping.
+coord = st.one_of(st.sampled_from([0.0, 1.0, -1.0, 2.0]), st.floats(-4, 4, allow_nan=False))
+size = st.one_of(st.sampled_from([1.0, 2.0, 4.0]), st.floats(0.2, 6, allow_nan=False))
 # Yaws include the exact degenerate values (multiples of 90 degrees) as well as arbitrary ones.
 yaw = st.one_of(st.sampled_from([0.0, math.pi / 2, -math.pi / 2, math.pi, 3 * math.pi / 2]),
                 st.floats(-2 * math.pi, 2 * math.pi, allow_nan=False))
@@ -57,6 +58,8 @@ def test_pairwise_iou_matches_shapely(a, b):
 
 @settings(max_examples=150, deadline=None)
 @given(st.lists(st.tuples(box, box), min_size=1, max_size=8))
+# Regression: a thin box spanning a square with shared, rotated edges (nearly collinear in float32).
+@example([(np.array([3.0, 0, 0, 4, 4, 1, 1]), np.array([3.0, 0, 0, 4, 0.3125, 1, 1]))])
 def test_paired_iou_matches_shapely_float32(pairs):
     a = np.stack([p[0] for p in pairs])
     b = np.stack([p[1] for p in pairs])

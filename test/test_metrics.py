@@ -133,13 +133,15 @@ def test_per_class_class_mean_and_by_tag():
     result = evaluate_predictions(preds, cars + peds)
     assert list(result["per_class"]) == ["car", "pedestrian"]  # SUPER_CLASSES order, present ones only
     car = result["per_class"]["car"]
-    assert car["count"] == 3 and car["bev_ap"]["A"] == pytest.approx(200 / 3) and car["3d_ap"]["B"] == pytest.approx(200 / 3)
+    assert car["count"] == 3
+    assert car["bev_ap"]["A"] == pytest.approx(200 / 3) and car["3d_ap"]["B"] == pytest.approx(200 / 3)
     assert result["per_class"]["pedestrian"] == {"count": 1, "bev_ap": {"A": 100.0, "B": 100.0},
                                                  "3d_ap": {"A": 100.0, "B": 100.0}}
     assert result["bev_ap"]["A"] == 75.0  # over commands
     assert result["class_mean"]["bev_ap"]["A"] == pytest.approx((200 / 3 + 100) / 2)  # over classes
     assert set(result["by_tag"]) == {"color", "far", "side"}
-    assert result["by_tag"]["color"]["count"] == 3 and result["by_tag"]["color"]["bev_ap"]["A"] == pytest.approx(200 / 3)
+    color = result["by_tag"]["color"]
+    assert color["count"] == 3 and color["bev_ap"]["A"] == pytest.approx(200 / 3)
     assert result["by_tag"]["far"]["bev_ap"]["A"] == 100.0 and result["by_tag"]["side"]["count"] == 1
 
 
@@ -240,7 +242,8 @@ def run_cli(module, *args):
 
 
 def test_evaluate_cli_writes_the_exact_json_layout(tmp_path):
-    anns = [ann("a", tags=["color"]), ann("b", "bus", size=(3.0, 11.0, 3.5)), ann("c", "traffic_cone", size=(0.4, 0.4, 1.0))]
+    anns = [ann("a", tags=["color"]), ann("b", "bus", size=(3.0, 11.0, 3.5)),
+            ann("c", "traffic_cone", size=(0.4, 0.4, 1.0))]
     preds = [shifted(anns[0]), shifted(anns[1], dx=4.0), pred("zzz")]
     (tmp_path / "ann.json").write_text(json.dumps(anns))
     (tmp_path / "p.json").write_text(json.dumps(preds))

@@ -115,7 +115,8 @@ def test_cam_instances_centres_match_projected_lidar_boxes(info, lidar_boxes):
     pairs = []
     for ci in cam_instances:
         cam_box = np.array(ci["bbox_3d"])  # camera frame: x, y, z, l, h, w, yaw
-        same = np.flatnonzero((labels == ci["bbox_label_3d"]) & np.all(np.isclose(pcdet[:, [3, 5, 4]], cam_box[3:6]), 1))
+        same_size = np.all(np.isclose(pcdet[:, [3, 5, 4]], cam_box[3:6]), axis=1)
+        same = np.flatnonzero((labels == ci["bbox_label_3d"]) & same_size)
         assert len(same) == 1, ci
         pairs.append((same[0], ci["center_2d"], ci["depth"]))
     idx = np.array([p[0] for p in pairs])

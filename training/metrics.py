@@ -241,7 +241,8 @@ def _ap_line(label: str, entry: dict, count: str = "") -> str:
 
 def format_tables(result: dict) -> str:
     """The paper's Table 2 layout (BEV AP @A @B, 3D AP @A @B), then per class and per tag."""
-    head = f"{'':<22}{'count':>7}  {'BEV AP':^13}   {'3D AP':^13}\n{'':<22}{'':>7}  {'@A':>6} {'@B':>6}   {'@A':>6} {'@B':>6}"
+    head = (f"{'':<22}{'count':>7}  {'BEV AP':^13}   {'3D AP':^13}\n"
+            f"{'':<22}{'':>7}  {'@A':>6} {'@B':>6}   {'@A':>6} {'@B':>6}")
     rule = "-" * len(head.splitlines()[0])
     lines = [
         f"Grounding AP (%) on {result['num_commands']} commands "
@@ -300,7 +301,7 @@ def upper_bound(proposals: list[dict], annotations: list[dict], *, proposal_sour
     best = torch.zeros(len(anns), dtype=torch.float64)
     if len(owner):
         owner_t = torch.from_numpy(owner.astype(np.int64))
-        cand = torch.from_numpy(np.concatenate([props[a["command_token"]] for a in anns if a["command_token"] in props]))
+        cand = torch.from_numpy(np.concatenate([props[t] for t in (a["command_token"] for a in anns) if t in props]))
         gt = torch.from_numpy(np.stack([a["box"] for a in anns]))[owner_t]
         best = best.scatter_reduce(0, owner_t, bev_iou_paired(cand, gt), reduce="amax", include_self=True)
     categories = [a["category"] for a in anns]

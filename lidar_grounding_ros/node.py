@@ -1,0 +1,168 @@
+"""The ROS 2 grounder node: a thin rclpy shell around :class:`lidar_grounding_ros.core.GrounderCore`.
+
+    grounder --ros-args -p model_path:=runs/mssg/model -r points:=/LIDAR_TOP -r command:=/command \\
+             -r image:=/CAM_FRONT/image_raw -r camera_info:=/CAM_FRONT/camera_info \\
+             -p lidar_to_camera:="[16 floats, row-major]"
+
+Subscribes (relative names, remap with ``--ros-args -r``):
+  ``points``       sensor_msgs/PointCloud2, sensor-data QoS. Only the newest cloud is kept: one that
+                   arrives while the model is busy replaces the waiting one (counted as ``stale``).
+  ``command``      std_msgs/String, reliable + transient-local, depth 1 (a late node still gets the
+                   last command). It stays active for every new cloud; an empty one stops and DELETEs.
+  ``camera_info``  sensor_msgs/CameraInfo (optional): K and size for the front-camera filter.
+  ``image``        sensor_msgs/Image (optional): for checkpoints with an image branch.
+  ``lidar_to_camera`` std_msgs/Float64MultiArray (optional, 16 floats): overrides the parameter, e.g.
+                   from a bag's per-frame ``/CAM_FRONT/lidar_to_camera``.
+Publishes:
+  ``grounding/marker``   visualization_msgs/Marker: ns ``grounding``, id 0, CUBE (ADD or DELETE), the
+                         cloud's header, pose = box centre + yaw, scale = (l, w, h), colour by score.
+  ``grounding/markers``  visualization_msgs/MarkerArray: that box plus a TEXT_VIEW_FACING label.
+Parameters: model_path, device, min_score, image_sync_tolerance, lidar_to_camera, max_points, fields,
+num_threads, drop_report_period.
+"""
+from __future__ import annotations
+
+import sys
+import threading
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+
+from lidar_grounding_ros import messages
+from lidar_grounding_ros.core import (CheckpointError, GrounderCore, GrounderParams, Grounding, LatestSlot,
+                                     ParameterError)
+from lidar_grounding_ros.dds import ensure_ros_env
+from lidar_grounding_ros.pointcloud2 import DEFAULT_FIELDS
+
+COMMAND_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+MARKER_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+
+
+class GrounderNode(Node):
+    def __init__(self, node_name: str = "grounder", **kwargs):
+        super().__init__(node_name, **kwargs)
+        declare = self.declare_parameter
+        declare("model_path", "")
+        declare("device", "cpu")
+        declare("min_score", 0.0)
+        declare("image_sync_tolerance", 0.05)
+        declare("lidar_to_camera", Parameter.Type.DOUBLE_ARRAY)
+        declare("max_points", 300_000)
+        declare("fields", list(DEFAULT_FIELDS))
+        declare("num_threads", 0)
+        declare("drop_report_period", 10.0)
+        value = self.get_parameter
+
+        threads = value("num_threads").value
+        if threads > 0:
+            import torch
+
+            torch.set_num_threads(threads)
+        extrinsic = value("lidar_to_camera").value
+        params = GrounderParams(min_score=value("min_score").value,
+                                image_sync_tolerance=value("image_sync_tolerance").value,
+                                lidar_to_camera=list(extrinsic) if extrinsic is not None else None,
+                                max_points=value("max_points").value, fields=list(value("fields").value))
+        self.core = GrounderCore.from_checkpoint(value("model_path").value, value("device").value, params,
+                                                 logger=self.get_logger())
+        self.get_logger().info(
+            f"model {value('model_path').value} on {value('device').value}; front-camera filter "
+            f"{'on' if self.core.front_camera_filter else 'off'}; fields {list(params.fields)}; "
+            f"min_score {params.min_score}")
+        self.types = messages.rclpy_types()
+        self._slot = LatestSlot()
+        self._running = True
+
+        self.marker_pub = self.create_publisher(self.types.Marker, "grounding/marker", MARKER_QOS)
+        self.markers_pub = self.create_publisher(self.types.MarkerArray, "grounding/markers", MARKER_QOS)
+        self.create_subscription(self.types.PointCloud2, "points", self._on_cloud, qos_profile_sensor_data)
+        self.create_subscription(self.types.String, "command", self._on_command, COMMAND_QOS)
+        self.create_subscription(self.types.CameraInfo, "camera_info", self.core.set_camera_info,
+                                 qos_profile_sensor_data)
+        self.create_subscription(self.types.Image, "image", self.core.add_image, qos_profile_sensor_data)
+        self.create_subscription(self.types.Float64MultiArray, "lidar_to_camera",
+                                 lambda msg: self.core.set_lidar_to_camera(msg.data), COMMAND_QOS)
+        self.create_timer(value("drop_report_period").value, self._report_drops)
+        self._worker = threading.Thread(target=self._work, name="grounder-worker", daemon=True)
+        self._worker.start()
+
+    # -------------------------------------------------------------- callbacks (executor thread)
+
+    def _on_cloud(self, msg) -> None:
+        if self._slot.put(msg):
+            self.core.drops.add("stale")
+            self.get_logger().debug("a cloud was replaced by a newer one before grounding (model slower than "
+                                    "the cloud rate)")
+
+    def _on_command(self, msg) -> None:
+        result = self.core.set_command(msg.data)
+        if result is not None:
+            self.publish(result)
+
+    def _report_drops(self) -> None:
+        report = self.core.drops.report()
+        if report:
+            self.get_logger().info(report)
+
+    # -------------------------------------------------------------- worker thread
+
+    def _work(self) -> None:
+        while self._running:
+            msg = self._slot.take(timeout=0.5)
+            if msg is None:
+                continue
+            try:
+                result = self.core.ground(msg)
+            except Exception as e:  # noqa: BLE001 - a model failure on one cloud must not kill the node
+                self.core.drops.add("model_error")
+                self.get_logger().error(f"grounding failed on a cloud: {type(e).__name__}: {e}")
+                continue
+            if result is not None and self._running:
+                self.publish(result)
+
+    def publish(self, result: Grounding) -> None:
+        t = self.types
+        header = messages.make_header(t, result.stamp_ns, result.frame_id)
+        if result.is_delete:
+            markers = [messages.delete_marker(t, header), messages.delete_marker(t, header,
+                                                                                 marker_id=messages.LABEL_ID)]
+        else:
+            label = self.core.display_command(result.command)
+            markers = [messages.box_marker(t, header, result.box, result.score, result.command),
+                       messages.label_marker(t, header, result.box, result.score, label)]
+        self.marker_pub.publish(markers[0])
+        self.markers_pub.publish(messages.marker_array(t, markers))
+
+    def destroy_node(self):
+        self._running = False
+        self._slot.close()
+        self._worker.join(timeout=5.0)
+        return super().destroy_node()
+
+
+def main(args=None) -> int:
+    ensure_ros_env()
+    rclpy.init(args=args if args is not None else sys.argv)
+    node = None
+    try:
+        node = GrounderNode()
+        rclpy.spin(node)
+    except (CheckpointError, ParameterError) as e:
+        rclpy.logging.get_logger("grounder").fatal(str(e))
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

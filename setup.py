@@ -54,7 +54,10 @@ setup(
         "test": ["pytest>=7", "hypothesis>=6"],
     },
     entry_points={
-        "console_scripts": [],
+        "console_scripts": [
+            # the ROS node; colcon puts it in lib/lidar_grounding_ros for `ros2 run lidar_grounding_ros grounder`
+            "grounder = lidar_grounding_ros.node:main",
+        ],
     },
     zip_safe=False,
 )

@@ -26,6 +26,7 @@ import sys
 import threading
 
 import rclpy
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -62,7 +63,10 @@ class GrounderNode(Node):
             import torch
 
             torch.set_num_threads(threads)
-        extrinsic = value("lidar_to_camera").value
+        try:
+            extrinsic = value("lidar_to_camera").value
+        except ParameterUninitializedException:  # not given: only needed with the front-camera filter
+            extrinsic = None
         params = GrounderParams(min_score=value("min_score").value,
                                 image_sync_tolerance=value("image_sync_tolerance").value,
                                 lidar_to_camera=list(extrinsic) if extrinsic is not None else None,

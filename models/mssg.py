@@ -1,0 +1,94 @@
+"""MSSG: multi-modal single shot grounding (Cheng et al. 2023, Sec. 3.3).
+
+Topology, each part built from its own ``model.*`` config section:
+
+    points   -> point_encoder (voxelnet | pillars) -> bev_backbone (SECOND) --\
+                                                                            fusion -> wsa blocks -> head
+    commands -> text_encoder (bert | gru) -----------------------------------/
+
+``forward(batch)`` returns the head maps (``heatmap`` (B, 1, H, W) logits, ``offset``, ``z``, ``size``,
+``rot``), ``loss(outputs, batch)`` applies the criterion given at construction (training.losses; kept
+out of models/ so the model has no training dependency) and ``predict(batch)`` decodes one box per
+command at the heatmap argmax. The score is the softmax probability of that cell over all cells (the
+quantity the training loss maximises at the GT cell), so it lies in [0, 1] and the scores of all
+cells of a map sum to 1.
+
+Extra batch keys (``images``, ``cam_intrinsics``, ``lidar2cam``, ``aug``) are accepted and unused:
+an image branch adds its BEV map to the list passed to the fusion.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from torch import nn
+
+from models.bev_backbone import build_bev_backbone
+from models.fusion import build_fusion
+from models.heads import CenterGridCoder, build_head
+from models.point_encoders import build_point_encoder
+from models.text_encoders import build_text_encoder
+from models.wsa import build_wsa
+
+
+class MSSG(nn.Module):
+    def __init__(self, point_encoder: nn.Module, bev_backbone: nn.Module, text_encoder: nn.Module, fusion: nn.Module,
+                 wsa: nn.Module, head: nn.Module, coder: CenterGridCoder, criterion: Optional[nn.Module] = None):
+        super().__init__()
+        self.point_encoder = point_encoder
+        self.bev_backbone = bev_backbone
+        self.text_encoder = text_encoder
+        self.fusion = fusion
+        self.wsa = wsa
+        self.head = head
+        self.coder = coder
+        self.criterion = criterion
+
+    @property
+    def tokenizer(self):
+        return self.text_encoder.tokenizer
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        points, commands = batch.get("points"), batch.get("commands")
+        if points is None or commands is None:
+            raise KeyError(f"batch needs 'points' and 'commands', got keys {sorted(batch)}")
+        if len(points) != len(commands):
+            raise ValueError(f"batch has {len(points)} point clouds but {len(commands)} commands")
+        bev_maps = [self.bev_backbone(self.point_encoder(points))]  # an image BEV map is appended here
+        text = self.text_encoder(commands)
+        x = self.wsa(self.fusion(bev_maps, text))
+        return self.head(x)
+
+    def loss(self, outputs: dict[str, torch.Tensor], batch: dict) -> dict[str, torch.Tensor]:
+        if self.criterion is None:
+            raise RuntimeError("this model was built without a criterion; build it with training.checkpoint."
+                               "build_model to train it")
+        if "gt_boxes" not in batch:
+            raise KeyError("loss needs batch['gt_boxes'] (B, 7); collate adds it when every sample has a box")
+        gt = batch["gt_boxes"].to(outputs["heatmap"].device)
+        return self.criterion(outputs, gt, self.coder)
+
+    @torch.no_grad()
+    def predict(self, batch: dict) -> dict[str, torch.Tensor]:
+        outputs = self.forward(batch)
+        probs = torch.softmax(outputs["heatmap"].flatten(1).float(), dim=1)
+        scores, index = probs.max(dim=1)
+        return {"boxes": self.coder.decode(outputs, index), "scores": scores}
+
+
+def build_mssg(model_cfg: dict, tokenizer, bert: Optional[nn.Module] = None,
+               criterion: Optional[nn.Module] = None) -> MSSG:
+    """Assemble MSSG from the ``model`` config section (see each part's module docstring for its keys)."""
+    for section in ("point_encoder", "text_encoder"):
+        if section not in model_cfg:
+            raise ValueError(f"model.{section} is required (got sections {sorted(model_cfg)})")
+    point_encoder = build_point_encoder(model_cfg["point_encoder"])
+    bev_backbone = build_bev_backbone(model_cfg.get("bev_backbone", {}), point_encoder.out_channels)
+    text_encoder = build_text_encoder(model_cfg["text_encoder"], tokenizer, bert)
+    fusion = build_fusion(model_cfg.get("fusion", {}), [bev_backbone.out_channels], text_encoder.out_channels)
+    wsa = build_wsa(model_cfg.get("wsa", {}), fusion.out_channels)
+    head = build_head(model_cfg.get("head", {}), fusion.out_channels)
+    voxelizer = point_encoder.voxelizer
+    stride = point_encoder.stride * bev_backbone.stride
+    coder = CenterGridCoder(voxelizer.point_cloud_range, [v * stride for v in voxelizer.voxel_size[:2]])
+    return MSSG(point_encoder, bev_backbone, text_encoder, fusion, wsa, head, coder, criterion)

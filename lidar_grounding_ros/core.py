@@ -491,9 +491,9 @@ class GrounderCore:
         score = float(out["scores"][0])
         done = time.perf_counter()
         with self._lock:
-            changed = self._command != command
-        if changed:  # the command changed or was cleared while the model ran: this box is outdated
-            self.drops.add("command_changed")
+            cleared = self._command is None
+        if cleared:  # an empty command arrived while the model ran: its DELETE must stay the last word
+            self.drops.add("command_cleared")
             return None
         timings = {"preprocess_ms": 1e3 * (prepared - start), "model_ms": 1e3 * (done - prepared),
                    "points": int(points.shape[0])}

@@ -346,7 +346,7 @@ def test_invalid_and_long_commands(model, real_frame, caplog):
     np.testing.assert_allclose(result.box, direct_prediction(model, points, kept)[0], atol=1e-5)
 
 
-def test_a_box_outdated_by_a_new_command_is_not_published(model, real_frame):
+def test_a_box_is_not_published_after_the_command_was_cleared(model, real_frame):
     core = make_core(model)
     core.set_command("the car")
     predict = model.predict
@@ -358,4 +358,4 @@ def test_a_box_outdated_by_a_new_command_is_not_published(model, real_frame):
 
     core.model = type("Wrapped", (), {"predict": staticmethod(predict_then_clear)})()
     assert core.ground(cloud(real_frame["points"][:3000])) is None
-    assert core.drops.total["command_changed"] == 1
+    assert core.drops.total["command_cleared"] == 1

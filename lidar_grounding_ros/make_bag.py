@@ -1,0 +1,151 @@
+"""Write a rosbag2 of Talk2Car commands on a nuScenes dataroot, for replaying to the grounder node.
+
+    python -m lidar_grounding_ros.make_bag --dataroot D [--version V] --commands F --out BAG
+        [--limit N] [--storage mcap|sqlite3] [--period 1.0] [--command-lead 0.2] [--no-images]
+
+Samples come from the offline loader (training.dataset.Talk2CarDataset, with the front-camera filter
+off so the bag holds the FULL sweep), so boxes, points and calibration are exactly what the offline
+evaluation sees. Works for the real nuScenes + Talk2Car and for the embedded dataroot of
+``python -m training.sim``. Topics and the ground-truth convention: lidar_grounding_ros/bags.py.
+
+Each command gets a slot of ``--period`` seconds of bag time: the command first, camera data and the
+cloud ``--command-lead`` seconds later (so a node has the command before the cloud), then the
+ground truth. Choose a period longer than the model's latency. No ROS install is needed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from lidar_grounding_ros import bags, messages
+from lidar_grounding_ros.pointcloud2 import DEFAULT_FIELDS, array_to_cloud
+
+log = logging.getLogger("lidar_grounding_ros.make_bag")
+GROUND_TRUTH_COLOR = (1.0, 0.85, 0.0, 0.5)  # translucent yellow, as the offline visualiser's GT
+
+
+def static_lidar_to_camera(nusc, lidar_token: str, cam_token: str) -> np.ndarray:
+    """LiDAR -> ego -> camera from the two calibrated_sensor records (no ego motion between them)."""
+    from nuscenes.utils.geometry_utils import transform_matrix
+    from pyquaternion import Quaternion
+
+    def calibration(token):
+        return nusc.get("calibrated_sensor", nusc.get("sample_data", token)["calibrated_sensor_token"])
+
+    lidar, cam = calibration(lidar_token), calibration(cam_token)
+    ego_from_lidar = transform_matrix(lidar["translation"], Quaternion(lidar["rotation"]))
+    cam_from_ego = transform_matrix(cam["translation"], Quaternion(cam["rotation"]), inverse=True)
+    return cam_from_ego @ ego_from_lidar
+
+
+def _image_size(dataset, index: int, sample) -> tuple[int, int]:
+    """CAM_FRONT (width, height): the sample_data record, else the decoded image, else the JPEG header."""
+    from PIL import Image
+
+    record = dataset.nusc.get("sample_data", sample.cam_token)
+    if record.get("width") and record.get("height"):
+        return int(record["width"]), int(record["height"])
+    if sample.image is not None:
+        return sample.image.shape[1], sample.image.shape[0]
+    with Image.open(dataset.image_path(index)) as image:
+        return image.size
+
+
+def make_bag(dataroot, commands, out, version=None, limit=None, storage="mcap", period=1.0, command_lead=0.2,
+             images=True, progress=True) -> dict:
+    """Write the bag; returns a summary {commands, messages per topic, lidar_to_camera (16 floats)}."""
+    from training.dataset import Talk2CarDataset
+    from training.inference import annotation_record
+
+    if period <= command_lead or command_lead <= 0:
+        raise ValueError(f"need 0 < command_lead ({command_lead}) < period ({period})")
+    dataset = Talk2CarDataset(dataroot, commands, version=version, front_camera_filter=False, load_image=images)
+    count = len(dataset) if limit is None else min(int(limit), len(dataset))
+    if count == 0:
+        raise ValueError(f"no usable command in {commands} (dataset dropped {dataset.dropped} without a class)")
+    store, types = messages.typestore(), messages.rosbags_types()
+    summary = {"commands": count, "messages": {}, "dropped_commands": dataset.dropped}
+    with bags.open_writer(Path(out), storage) as writer:
+        connections = {}
+
+        def write(topic, msgtype, msg, stamp_ns):
+            if topic not in connections:
+                connections[topic] = writer.add_connection(topic, msgtype, typestore=store)
+            writer.write(connections[topic], stamp_ns, store.serialize_cdr(msg, msgtype))
+            summary["messages"][topic] = summary["messages"].get(topic, 0) + 1
+
+        first_sample = dataset[0]
+        start = int(first_sample.timestamp) * 1000
+        extrinsic = static_lidar_to_camera(dataset.nusc, first_sample.lidar_token, first_sample.cam_token)
+        writer.set_custom_data(bags.EXTRINSIC_KEY, json.dumps(extrinsic.ravel().tolist()))
+        summary["lidar_to_camera"] = extrinsic.ravel().tolist()
+        for index in tqdm(range(count), desc="make_bag", unit="cmd", disable=not progress):
+            sample = first_sample if index == 0 else dataset[index]
+            slot = start + int(round(index * period * 1e9))
+            at_cloud = slot + int(round(command_lead * 1e9))
+            lidar_stamp = int(sample.timestamp) * 1000
+            cam_stamp = int(dataset.nusc.get("sample_data", sample.cam_token)["timestamp"]) * 1000
+            cam_header = messages.make_header(types, cam_stamp, bags.CAMERA_FRAME)
+            lidar_header = messages.make_header(types, lidar_stamp, bags.LIDAR_FRAME)
+            width, height = _image_size(dataset, index, sample)
+            write(bags.COMMAND_TOPIC, "std_msgs/msg/String", messages.string_msg(types, sample.command), slot)
+            write(bags.CAMERA_INFO_TOPIC, "sensor_msgs/msg/CameraInfo",
+                  messages.camera_info_msg(types, cam_header, sample.cam_intrinsic, width, height), at_cloud - 2)
+            write(bags.EXTRINSIC_TOPIC, "std_msgs/msg/Float64MultiArray",
+                  messages.matrix_msg(types, sample.lidar2cam), at_cloud - 2)
+            if images and sample.image is not None:
+                write(bags.IMAGE_TOPIC, "sensor_msgs/msg/Image", messages.image_msg(types, cam_header, sample.image),
+                      at_cloud - 1)
+            write(bags.LIDAR_TOPIC, "sensor_msgs/msg/PointCloud2",
+                  array_to_cloud(sample.points[:, :len(DEFAULT_FIELDS)], lidar_header, DEFAULT_FIELDS, types=types),
+                  at_cloud)
+            record = annotation_record(sample)
+            r, g, b, a = GROUND_TRUTH_COLOR
+            write(bags.GROUND_TRUTH_TOPIC, "visualization_msgs/msg/Marker",
+                  messages.box_marker(types, lidar_header, dataset.boxes[index], 1.0, sample.command,
+                                      ns=messages.GROUND_TRUTH_NS, marker_id=index, extra=record,
+                                      color=types.ColorRGBA(r=r, g=g, b=b, a=a)), at_cloud + 1)
+    return summary
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m lidar_grounding_ros.make_bag", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataroot", required=True, help="nuScenes-format dataroot (real or embedded)")
+    parser.add_argument("--version", help="table version (default: the single v1.0-* folder)")
+    parser.add_argument("--commands", required=True, help="Talk2Car v1.1 command file on that dataroot")
+    parser.add_argument("--out", required=True, help="output bag directory (must not exist)")
+    parser.add_argument("--limit", type=int, help="only the first N usable commands")
+    parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="rosbag2 storage")
+    parser.add_argument("--period", type=float, default=1.0, help="bag seconds per command (default 1.0)")
+    parser.add_argument("--command-lead", type=float, default=0.2,
+                        help="seconds between a slot's command and its cloud (default 0.2)")
+    parser.add_argument("--no-images", action="store_true", help="leave out /CAM_FRONT/image_raw (smaller bags)")
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        summary = make_bag(args.dataroot, args.commands, args.out, version=args.version, limit=args.limit,
+                           storage=args.storage, period=args.period, command_lead=args.command_lead,
+                           images=not args.no_images)
+    except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:
+        log.error(str(e))
+        return 1
+    log.info("wrote %s: %d commands; %s", args.out, summary["commands"],
+             ", ".join(f"{t} {n}" for t, n in sorted(summary["messages"].items())))
+    print("lidar_to_camera (static LiDAR -> CAM_FRONT, row-major; also in the bag metadata):")
+    print(json.dumps(summary["lidar_to_camera"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -35,7 +35,14 @@ WEIGHTS_FILE = "model.safetensors"
 TEXT_DIR = "text_encoder"
 STATE_JSON = "training_state.json"
 STATE_TENSORS = "training_state.safetensors"
-MODEL_TYPES = ("mssg",)
+
+
+def _build_mssg(model_cfg: dict, tokenizer, bert) -> nn.Module:
+    return build_mssg(model_cfg, tokenizer, bert, criterion=build_loss(model_cfg.get("loss")))
+
+
+# model.type -> builder(model section without 'type', tokenizer, BertModel or None)
+MODEL_BUILDERS: dict[str, Callable[[dict, Any, Optional[nn.Module]], nn.Module]] = {"mssg": _build_mssg}
 
 
 def default_text_encoder_path() -> Path:
@@ -101,8 +108,8 @@ def _model_section(config: dict) -> dict:
                          f"{sorted(config) if isinstance(config, dict) else type(config).__name__}")
     model_cfg = config["model"]
     kind = model_cfg.get("type", "mssg")
-    if kind not in MODEL_TYPES:
-        raise ValueError(f"model.type must be one of {list(MODEL_TYPES)}, got {kind!r}")
+    if kind not in MODEL_BUILDERS:
+        raise ValueError(f"model.type must be one of {sorted(MODEL_BUILDERS)}, got {kind!r}")
     if not isinstance(model_cfg.get("text_encoder"), dict):
         raise ValueError("model.text_encoder is required (type: bert or gru)")
     return model_cfg
@@ -113,8 +120,8 @@ def _build(config: dict, text_folder: Optional[Path], with_weights: bool) -> nn.
     text_cfg = model_cfg["text_encoder"]
     folder = text_folder if text_folder is not None else resolve_text_encoder_path(text_cfg)
     tokenizer, bert = _load_text_parts(text_cfg, folder, with_weights)
-    model_cfg = {k: v for k, v in model_cfg.items() if k != "type"}
-    return build_mssg(model_cfg, tokenizer, bert, criterion=build_loss(model_cfg.get("loss")))
+    builder = MODEL_BUILDERS[model_cfg.get("type", "mssg")]
+    return builder({k: v for k, v in model_cfg.items() if k != "type"}, tokenizer, bert)
 
 
 def build_model(config: dict) -> nn.Module:

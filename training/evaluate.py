@@ -1,6 +1,8 @@
 """Score grounding predictions with the paper's metrics (MSSG Table 2: BEV / 3D AP at IoU types A and B).
 
     python -m training.evaluate --predictions P.json --annotations ANN.json [--json OUT.json]
+    python -m training.evaluate --checkpoint MODEL_DIR --dataroot D [--version V] --split val [--commands F]
+        [--shuffle-commands] --json OUT [--predictions-out P.json]
 
 The scoring itself lives in training/metrics.py (pure functions); this module only reads files,
 prints the tables and writes the JSON, so other modes (e.g. scoring a checkpoint) can reuse
@@ -9,8 +11,12 @@ prints the tables and writes the JSON, so other modes (e.g. scoring a checkpoint
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
+from pathlib import Path
+
+import numpy as np
 
 from training.classes import IOU_THRESHOLDS
 from training.metrics import evaluate_predictions, format_tables, load_json_list, write_json
@@ -41,6 +47,19 @@ def build_parser() -> argparse.ArgumentParser:
     files.add_argument("--annotations", metavar="ANN.json",
                        help='JSON list of {"command_token", "command", "category", "center", "size", "yaw", '
                             '"tags"} as written by training.annotations')
+    ckpt = parser.add_argument_group("run a checkpoint on a dataroot split")
+    ckpt.add_argument("--checkpoint", metavar="MODEL_DIR", help="checkpoint directory (config.json + model.safetensors)")
+    ckpt.add_argument("--dataroot", help="nuScenes-format dataroot")
+    ckpt.add_argument("--version", help="dataset version (default: the single v1.0-* folder in the dataroot)")
+    ckpt.add_argument("--split", default="val", help="command split: reads DATAROOT/talk2car/SPLIT_commands.json")
+    ckpt.add_argument("--commands", metavar="F", help="another Talk2Car-format command file on the same dataroot")
+    ckpt.add_argument("--shuffle-commands", action="store_true",
+                      help="language ablation: permute the commands among the split's samples before grounding")
+    ckpt.add_argument("--seed", type=int, default=0, help="seed of the --shuffle-commands permutation")
+    ckpt.add_argument("--predictions-out", metavar="P.json", help="also write the predictions (P.json format)")
+    ckpt.add_argument("--batch-size", type=int, default=4, help="inference batch size")
+    ckpt.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1")
+    ckpt.add_argument("--limit", type=int, help="only the first N commands")
     parser.add_argument("--json", metavar="OUT.json", help="also write the full result (overall, per class, "
                                                            "class mean, per tag) to this JSON file")
     return parser
@@ -54,12 +73,57 @@ def report(result: dict, json_path=None) -> None:
         log.info("wrote %s", json_path)
 
 
+def shuffled_commands(texts: list[str], seed: int) -> list[str]:
+    """A permutation with no fixed point when possible, so every sample gets another sample's command."""
+    rng = np.random.default_rng(seed)
+    n = len(texts)
+    if n < 2:
+        return list(texts)
+    order = rng.permutation(n)
+    return [texts[j] for j in np.roll(order, 1)[np.argsort(order)]]
+
+
+def evaluate_checkpoint(args) -> dict:
+    """Ground every command of a split with a checkpoint and score it."""
+    import torch
+
+    from training.checkpoint import load_model
+    from training.data_setup import build_dataset
+    from training.inference import predict_dataset
+
+    model = load_model(args.checkpoint, device=args.device)
+    config = json.loads((Path(args.checkpoint) / "config.json").read_text())
+    dataset = build_dataset(config, args.split, commands=args.commands, dataroot=args.dataroot, version=args.version)
+    indices = list(range(len(dataset)))[:args.limit] if args.limit else None
+    commands = None
+    if args.shuffle_commands:
+        texts = [dataset.commands[i].command for i in (indices or range(len(dataset)))]
+        commands = shuffled_commands(texts, args.seed)
+    with torch.inference_mode():
+        predictions, annotations = predict_dataset(model, dataset, batch_size=args.batch_size, device=args.device,
+                                                   indices=indices, commands=commands)
+    if args.predictions_out:
+        write_json(predictions, args.predictions_out)
+        log.info("wrote %d predictions to %s", len(predictions), args.predictions_out)
+    return evaluate_predictions(predictions, annotations)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.checkpoint is not None:
+        if args.dataroot is None:
+            parser.error("--checkpoint needs --dataroot")
+        try:
+            result = evaluate_checkpoint(args)
+        except (FileNotFoundError, ValueError) as e:
+            log.error("%s", e)
+            return 2
+        report(result, args.json)
+        return 0
     if args.predictions is None or args.annotations is None:
-        parser.error("give both --predictions P.json and --annotations ANN.json")
+        parser.error("give --checkpoint MODEL_DIR --dataroot D, or both --predictions P.json and --annotations ANN.json")
     try:
         predictions = load_json_list(args.predictions, "predictions")
         annotations = load_json_list(args.annotations, "annotations")

@@ -1,0 +1,254 @@
+"""Train a grounding model from a YAML config.
+
+    python -m training.train --config mssg_sim.yaml --out runs/mssg
+    torchrun --nproc_per_node=2 -m training.train --config mssg_sim.yaml --out runs/mssg
+
+Writes RUN/metrics.jsonl (one JSON record per log step and per evaluation), RUN/model/ (the best
+checkpoint by val BEV AP@A: config.json + model.safetensors) and RUN/last/ (the latest checkpoint plus
+optimizer/scheduler/step state, so --resume continues at the step where a killed run stopped).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from training import distributed as dist_utils
+from training.checkpoint import (build_model, load_training_state, save_model, save_training_state)
+from training.config import load_config
+from training.data_setup import build_datasets
+from training.inference import predict_dataset
+from training.metrics import evaluate_predictions, format_tables
+from training.sample import collate
+
+log = logging.getLogger("training.train")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m training.train",
+        description="Train a LiDAR grounding model (MSSG, GBD, detector) from a YAML config. The config composes "
+                    "with _base_ and any key can be overridden with --set. Evaluates on val at the end (and every "
+                    "train.eval_every_epochs epochs), keeps the best model by val BEV AP@A in RUN/model/ and the "
+                    "latest state in RUN/last/ for --resume.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--config", required=True, help="config YAML: a path or a name in training/configs (mssg_sim.yaml)")
+    p.add_argument("--out", required=True, type=Path, help="run directory (created)")
+    p.add_argument("--dataroot", help="nuScenes-format dataroot (overrides data.dataroot)")
+    p.add_argument("--version", help="dataset version folder (default: the single v1.0-* folder in the dataroot)")
+    p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps (caps the schedule too)")
+    p.add_argument("--resume", action="store_true", help="continue from RUN/last/ at the step it stopped")
+    p.add_argument("--init-from", type=Path, metavar="MODEL_DIR",
+                   help="initialise matching weights (same name and shape) from another checkpoint, e.g. a detector")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. --set train.epochs=2 --set model.loss.gamma=0.2")
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda when available)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p
+
+
+class MetricsLog:
+    """Append-only JSON lines; only rank 0 writes."""
+
+    def __init__(self, path: Path, enabled: bool):
+        self.path, self.enabled = path, enabled
+
+    def write(self, record: dict) -> None:
+        if self.enabled:
+            with open(self.path, "a", encoding="utf-8") as f:
+                f.write(json.dumps(record) + "\n")
+
+
+def epoch_batches(n: int, batch_size: int, epoch: int, seed: int, rank: int = 0, world: int = 1) -> list[list[int]]:
+    """Deterministic per-epoch shuffle, sharded by rank; resuming replays the same order."""
+    order = np.random.default_rng(seed + epoch).permutation(n)
+    per_rank = len(order) // world if world > 1 else len(order)
+    order = order[rank * per_rank:(rank + 1) * per_rank] if world > 1 else order
+    return [order[i:i + batch_size].tolist() for i in range(0, len(order) - batch_size + 1, batch_size)] or \
+        ([order.tolist()] if len(order) else [])
+
+
+def build_optimizer(train_cfg: dict, model: torch.nn.Module, total_steps: int):
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt_type = train_cfg.get("optimizer", "adamw").lower()
+    lr = float(train_cfg.get("lr", 1e-3))
+    wd = float(train_cfg.get("weight_decay", 0.01))
+    if opt_type == "adamw":
+        optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=wd, betas=(0.95, 0.99))
+    elif opt_type == "sgd":
+        optimizer = torch.optim.SGD(params, lr=lr, momentum=float(train_cfg.get("momentum", 0.9)), weight_decay=wd)
+    else:
+        raise ValueError(f"train.optimizer must be adamw or sgd, got {opt_type!r}")
+    sched_type = train_cfg.get("schedule", "onecycle").lower()
+    if sched_type == "onecycle":
+        low, high = train_cfg.get("momentum_range", [0.85, 0.95])
+        scheduler = torch.optim.lr_scheduler.OneCycleLR(
+            optimizer, max_lr=lr, total_steps=max(total_steps, 1), pct_start=float(train_cfg.get("pct_start", 0.4)),
+            base_momentum=low, max_momentum=high, div_factor=float(train_cfg.get("div_factor", 10.0)),
+            final_div_factor=float(train_cfg.get("final_div_factor", 100.0)), cycle_momentum=True)
+    elif sched_type == "step":
+        # milestones are given in fractions of the schedule so they scale with epochs (paper: epoch 16 of 20)
+        milestones = [max(1, int(f * total_steps)) for f in train_cfg.get("milestones", [0.8])]
+        scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones, gamma=float(train_cfg.get("lr_drop", 0.1)))
+    elif sched_type == "constant":
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda _: 1.0)
+    else:
+        raise ValueError(f"train.schedule must be onecycle, step or constant, got {sched_type!r}")
+    return optimizer, scheduler
+
+
+def init_from(model: torch.nn.Module, model_dir: Path) -> dict:
+    """Copy every tensor whose name and shape match (e.g. point encoder + backbone of a detector)."""
+    from safetensors.torch import load_file
+
+    path = Path(model_dir) / "model.safetensors"
+    if not path.is_file():
+        raise FileNotFoundError(f"--init-from: {path} does not exist (expected a checkpoint directory)")
+    source = load_file(str(path))
+    own = model.state_dict()
+    matched = {k: v for k, v in source.items() if k in own and own[k].shape == v.shape}
+    own.update(matched)
+    model.load_state_dict(own)
+    skipped = sorted(set(source) - set(matched))
+    return {"loaded": len(matched), "skipped": len(skipped), "total_in_model": len(own)}
+
+
+def run_evaluation(model, dataset, config: dict, device: str, progress: bool) -> dict:
+    eval_cfg = config.get("eval", {})
+    limit = eval_cfg.get("max_commands")
+    indices = list(range(len(dataset)))[:limit] if limit else None
+    predictions, annotations = predict_dataset(model, dataset, batch_size=int(eval_cfg.get("batch_size", 4)),
+                                               device=device, indices=indices, progress=progress, desc="eval val")
+    return evaluate_predictions(predictions, annotations)
+
+
+def train(args) -> dict:
+    config = load_config(args.config, args.overrides)
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    info = dist_utils.init_distributed(device)
+    if info.enabled and device.startswith("cuda"):
+        device = f"cuda:{info.local_rank}"
+    out: Path = args.out
+    if info.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+    dist_utils.barrier(info)
+    progress = info.is_main and not args.quiet
+    train_cfg = config.setdefault("train", {})
+    seed = int(train_cfg.get("seed", 0))
+    torch.manual_seed(seed + info.rank)
+
+    train_set, val_set = build_datasets(config, dataroot=args.dataroot, version=args.version)
+    batch_size = int(train_cfg.get("batch_size", 4))
+    epochs = int(train_cfg.get("epochs", 20))
+    steps_per_epoch = len(epoch_batches(len(train_set), batch_size, 0, seed, info.rank, info.world_size))
+    if steps_per_epoch == 0:
+        raise ValueError(f"the train split has {len(train_set)} commands, fewer than one batch of {batch_size}")
+    total_steps = epochs * steps_per_epoch
+    if args.max_steps is not None:
+        total_steps = min(total_steps, args.max_steps)
+
+    model = build_model(config).to(device)
+    if args.init_from is not None:
+        stats = init_from(model, args.init_from)
+        log.info("initialised from %s: %s", args.init_from, stats)
+        config.setdefault("provenance", {})["init_from"] = str(args.init_from)
+    optimizer, scheduler = build_optimizer(train_cfg, model, total_steps)
+    step, best = 0, -math.inf
+    if args.resume:
+        if not (out / "last" / "model.safetensors").is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint in {out / 'last'}")
+        state = load_training_state(out / "last", model, optimizer, scheduler)
+        step, best = int(state["step"]), float(state.get("best", -math.inf))
+        log.info("resumed from %s at step %d", out / "last", step)
+    ddp_model = torch.nn.parallel.DistributedDataParallel(model) if info.enabled else model
+    metrics = MetricsLog(out / "metrics.jsonl", info.is_main)
+    if info.is_main:
+        (out / "config.json").write_text(json.dumps(config, indent=2))
+    log_every = int(train_cfg.get("log_every", 10))
+    eval_every = int(train_cfg.get("eval_every_epochs", 0))
+    save_every = int(train_cfg.get("save_every_steps", 200))
+
+    def save_last() -> None:
+        if info.is_main:
+            save_training_state(out / "last", model, config, optimizer, scheduler, {"step": step, "best": best})
+
+    def evaluate_and_keep_best(epoch: int) -> dict:
+        nonlocal best
+        result = {}
+        if info.is_main:
+            result = run_evaluation(model, val_set, config, device, progress)
+            metrics.write({"type": "eval", "step": step, "epoch": epoch, "split": "val", **result})
+            if result["bev_ap"]["A"] > best or not (out / "model" / "model.safetensors").is_file():
+                best = max(best, result["bev_ap"]["A"])
+                save_model(model, config, out / "model")
+            log.info("step %d val BEV AP@A %.2f (best %.2f)", step, result["bev_ap"]["A"], best)
+        model.train()
+        dist_utils.barrier(info)
+        return result
+
+    model.train()
+    start_epoch = step // steps_per_epoch
+    bar = tqdm(total=total_steps, initial=step, desc="train", unit="step", disable=not progress, dynamic_ncols=True)
+    t0 = time.time()
+    result: dict = {}
+    for epoch in range(start_epoch, epochs):
+        if step >= total_steps:
+            break
+        batches = epoch_batches(len(train_set), batch_size, epoch, seed, info.rank, info.world_size)
+        train_set.set_epoch(epoch)  # augmentation draws depend on (seed, epoch, index): resume replays them
+        for batch_indices in batches[step - epoch * steps_per_epoch:]:
+            batch = collate([train_set[i] for i in batch_indices], device=device)
+            outputs = ddp_model(batch)
+            losses = model.loss(outputs, batch)
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), float(train_cfg.get("grad_clip", 10.0)))
+            optimizer.step()
+            scheduler.step()
+            step += 1
+            if step % log_every == 0 or step == total_steps:
+                record = {k: dist_utils.all_reduce_mean(float(v), info, device) for k, v in losses.items()
+                          if torch.is_tensor(v) and v.numel() == 1}
+                record.update(type="train", step=step, epoch=epoch, lr=scheduler.get_last_lr()[0],
+                              elapsed_s=round(time.time() - t0, 2))
+                metrics.write(record)
+                bar.set_postfix(loss=f"{record['loss']:.3f}", lr=f"{record['lr']:.2e}")
+            bar.update(1)
+            if save_every and step % save_every == 0:
+                save_last()
+            if step >= total_steps:
+                break
+        finished_epoch = step == (epoch + 1) * steps_per_epoch
+        if eval_every and finished_epoch and (epoch + 1) % eval_every == 0 and step < total_steps:
+            evaluate_and_keep_best(epoch)
+    bar.close()
+    save_last()
+    result = evaluate_and_keep_best(step // steps_per_epoch)
+    if info.is_main:
+        print(format_tables(result))
+        print(f"best model (val BEV AP@A {best:.2f}): {out / 'model'}")
+    dist_utils.shutdown(info)
+    return result
+
+
+def main(argv=None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    args = build_parser().parse_args(argv)
+    threads = os.environ.get("OMP_NUM_THREADS")
+    if threads:
+        torch.set_num_threads(int(threads))
+    train(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

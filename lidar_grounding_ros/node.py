@@ -15,7 +15,9 @@ Subscribes (relative names, remap with ``--ros-args -r``):
                    from a bag's per-frame ``/CAM_FRONT/lidar_to_camera``.
 Publishes:
   ``grounding/marker``   visualization_msgs/Marker: ns ``grounding``, id 0, CUBE (ADD or DELETE), the
-                         cloud's header, pose = box centre + yaw, scale = (l, w, h), colour by score.
+                         cloud's header, pose = box centre + yaw, scale = (l, w, h), colour by score;
+                         text = JSON {score, command, wait_ms, preprocess_ms, model_ms} (RViz ignores
+                         it): time waiting for the model, conversion + filtering, model.
   ``grounding/markers``  visualization_msgs/MarkerArray: that box plus a TEXT_VIEW_FACING label.
 Parameters: model_path, device, min_score, image_sync_tolerance, lidar_to_camera, max_points, fields,
 num_threads, drop_report_period.
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import sys
 import threading
+import time
 
 import rclpy
 from rclpy.exceptions import ParameterUninitializedException
@@ -97,7 +100,7 @@ class GrounderNode(Node):
     # -------------------------------------------------------------- callbacks (executor thread)
 
     def _on_cloud(self, msg) -> None:
-        if self._slot.put(msg):
+        if self._slot.put((time.perf_counter(), msg)):
             self.core.drops.add("stale")
             self.get_logger().debug("a cloud was replaced by a newer one before grounding (model slower than "
                                     "the cloud rate)")
@@ -116,9 +119,11 @@ class GrounderNode(Node):
 
     def _work(self) -> None:
         while self._running:
-            msg = self._slot.take(timeout=0.5)
-            if msg is None:
+            item = self._slot.take(timeout=0.5)
+            if item is None:
                 continue
+            received_at, msg = item
+            waited_ms = 1e3 * (time.perf_counter() - received_at)
             try:
                 result = self.core.ground(msg)
             except Exception as e:  # noqa: BLE001 - a model failure on one cloud must not kill the node
@@ -126,6 +131,7 @@ class GrounderNode(Node):
                 self.get_logger().error(f"grounding failed on a cloud: {type(e).__name__}: {e}")
                 continue
             if result is not None and self._running:
+                result.timings_ms["wait_ms"] = waited_ms  # time in the slot while the model was busy
                 self.publish(result)
 
     def publish(self, result: Grounding) -> None:
@@ -136,7 +142,8 @@ class GrounderNode(Node):
                                                                                  marker_id=messages.LABEL_ID)]
         else:
             label = self.core.display_command(result.command)
-            markers = [messages.box_marker(t, header, result.box, result.score, result.command),
+            timings = {k: round(v, 3) for k, v in result.timings_ms.items() if k.endswith("_ms")}
+            markers = [messages.box_marker(t, header, result.box, result.score, result.command, extra=timings),
                        messages.label_marker(t, header, result.box, result.score, label)]
         self.marker_pub.publish(markers[0])
         self.markers_pub.publish(messages.marker_array(t, markers))

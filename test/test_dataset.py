@@ -167,11 +167,10 @@ def test_image_and_lidar2cam(val_set, nusc):
     np.testing.assert_array_equal(mine, _devkit_in_image(nusc, xyz, cam_sd, nusc.get("sample_data", sample.lidar_token)))
 
 
-def test_sweeps_match_devkit_multisweep(val_set, nusc):
-    dataset = Talk2CarDataset(val_set.dataroot, val_set.commands, nusc=nusc, front_camera_filter=False, n_sweeps=3)
-    index = next((i for i in range(len(dataset)) if len(dataset._keyframes[i].sweeps) == 3), None)
-    if index is None:
-        pytest.skip("no simulator keyframe has 3 past sweeps")
+def test_sweeps_match_devkit_multisweep(sim_dataroot, nusc):
+    dataset = Talk2CarDataset(sim_dataroot, sim_dataroot / "talk2car" / "train_commands.json", nusc=nusc,
+                              front_camera_filter=False, n_sweeps=3)
+    index = next(i for i in range(len(dataset)) if len(dataset._keyframes[i].sweeps) == 3)
     points = dataset[index].points
     assert points.shape[1] == 6 and points.dtype == np.float32
     sample_rec = nusc.get("sample", dataset[index].sample_token)

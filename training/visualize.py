@@ -40,7 +40,7 @@ LABEL_COLOR = (120, 120, 135)
 TEXT_COLOR = (235, 235, 235)
 EGO_COLOR = (150, 150, 150)
 GRID_STEP = 10.0            # metres
-DEFAULT_VIEW = (-40.0, 40.0, -10.0, 70.0)  # x_min, x_max, y_min, y_max in metres: the front of the car
+DEFAULT_VIEW = (-30.0, 30.0, -5.0, 55.0)  # x_min, x_max, y_min, y_max (m): ahead of the car, where Talk2Car objects are
 VIEW_MARGIN = 6.0
 HEIGHT_RANGE = (-2.5, 1.5)  # LiDAR z (the sensor is ~1.8 m above the road)
 # Blue -> cyan -> near white: never yellow or red, so the boxes always stand out.

@@ -71,7 +71,11 @@ def read_messages(path: Path, topics=None):
 
 
 def bag_custom_data(path: Path) -> dict:
-    from rosbags.rosbag2 import Reader
+    """The ``custom_data`` of a rosbag2 directory's metadata.yaml (format version >= 6)."""
+    import yaml
 
-    with Reader(Path(path)) as reader:
-        return dict(reader.metadata.get("custom_data") or {})
+    meta = Path(path) / "metadata.yaml"
+    if not meta.is_file():
+        raise FileNotFoundError(f"{meta} does not exist (not a rosbag2 bag directory)")
+    info = yaml.safe_load(meta.read_text(encoding="utf-8")).get("rosbag2_bagfile_information", {})
+    return dict(info.get("custom_data") or {})

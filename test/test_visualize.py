@@ -99,7 +99,10 @@ def test_visualize_cli(sim_dataroot, tmp_path):
         pixels = np.asarray(Image.open(png).convert("RGB"))
         assert (pixels.shape[1], pixels.shape[0]) == _expected_size(image_hw)
         bev = pixels[:PANEL_SIZE, :PANEL_SIZE]
-        assert _mask(bev, GT_COLOR).sum() > 20 and _mask(bev, PRED_COLOR).sum() > 20
+        # Small objects (a pedestrian is ~7 px wide) partly hidden under the prediction: a few pixels.
+        assert _mask(bev, GT_COLOR).sum() >= 5 and _mask(bev, PRED_COLOR).sum() >= 5
+        camera = pixels[:PANEL_SIZE, PANEL_SIZE:]  # the referred objects are in CAM_FRONT view
+        assert _mask(camera, GT_COLOR).sum() >= 5 and _mask(camera, PRED_COLOR).sum() >= 5
 
 
 def test_visualize_cli_errors(sim_dataroot, tmp_path):

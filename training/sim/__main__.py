@@ -1,0 +1,63 @@
+"""python -m training.sim --out DIR: write the embedded nuScenes-format dataroot with Talk2Car commands.
+
+Defaults are sized for the project's main job (simulate + train MSSG on 2 CPU cores within 15
+minutes): --train 2000 / --val 400 commands take ~45 + ~9 scenes of 10-14 keyframes (~4.5 commands
+per keyframe), about 1.5 minutes with 2 workers, and are enough for a model to learn grounding.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from training.sim.dataroot import DEFAULT_TRAIN, DEFAULT_VAL, generate_dataroot
+
+log = logging.getLogger("training.sim")
+
+
+def _positive(value: str) -> int:
+    n = int(value)
+    if n <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return n
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python -m training.sim",
+        description=(
+            "Simulate a nuScenes-format dataroot (v1.0-sim tables, LIDAR_TOP sweeps, CAM_FRONT images) with "
+            "Talk2Car v1.1 command files (talk2car/train_commands.json, talk2car/val_commands.json, plus a "
+            "'tags' key), so the real loader, every model, the node and the bags run without the real data. "
+            "Scenes are named after real nuScenes scenes of the devkit's train/val splits. The same seed "
+            "always gives byte-identical files."),
+        epilog=(
+            f"Defaults: --train {DEFAULT_TRAIN} --val {DEFAULT_VAL}. Sized for the main job (generation + MSSG "
+            "training on 2 CPU cores within 15 minutes): ~45 train + ~9 val scenes of 10-14 keyframes at 2 Hz, "
+            "3-6 commands per keyframe, about 1.5 minutes with 2 workers. That is enough commands for a model "
+            "to learn grounding by class, colour, side, distance and relations; benchmark with "
+            "`python -m training.sim.benchmark`."),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", required=True, type=Path, help="dataroot to write (created; our sub-folders are replaced)")
+    p.add_argument("--seed", type=int, default=0, help="random seed: same seed, same files")
+    p.add_argument("--train", type=_positive, default=DEFAULT_TRAIN, help="number of train commands")
+    p.add_argument("--val", type=_positive, default=DEFAULT_VAL, help="number of val commands")
+    p.add_argument("--workers", type=_positive, default=None,
+                   help="processes (parallel over scenes); default: the CPUs available, at most 8")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, warnings only")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    summary = generate_dataroot(args.out, seed=args.seed, n_train=args.train, n_val=args.val,
+                                workers=args.workers, progress=not args.quiet)
+    log.info("wrote %s: %s", args.out, summary.one_line())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,174 @@
+"""Generate a whole dataroot: plan scenes per split, simulate them in parallel, merge, write.
+
+Commands are counted per split: scenes are simulated in batches until the split has enough, then
+the list is cut to exactly the number asked for (scene order, so the result does not depend on
+how many workers ran).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import multiprocessing as mp
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from nuscenes.utils import splits
+from tqdm import tqdm
+
+from training.sim import nuscenes_writer as W
+from training.sim.generate import COMMANDS_PER_SAMPLE, SAMPLES_PER_SCENE, SceneJob, SceneResult, simulate_scene
+
+log = logging.getLogger(__name__)
+
+DEFAULT_TRAIN = 2000
+DEFAULT_VAL = 400
+# Planning estimate of commands per scene (keyframes x commands asked x share that find a target).
+EXPECTED_COMMANDS_PER_SCENE = np.mean(SAMPLES_PER_SCENE) * np.mean(COMMANDS_PER_SAMPLE) * 0.85
+OUTPUTS = (W.VERSION, "samples/LIDAR_TOP", "samples/CAM_FRONT", "maps", "talk2car", "sim")
+
+
+@dataclass
+class Summary:
+    scenes: dict
+    samples: int
+    commands: dict
+    seconds: float
+
+    def one_line(self) -> str:
+        return (f"{self.scenes['train']} train + {self.scenes['val']} val scenes, {self.samples} keyframes, "
+                f"{self.commands['train']} train + {self.commands['val']} val commands in {self.seconds:.1f} s")
+
+
+def scene_names(seed: int, split: str) -> list[str]:
+    """The split's real nuScenes scene names in a seed-dependent order."""
+    names = list(splits.train if split == "train" else splits.val)
+    order = np.random.default_rng([seed, 7, 0 if split == "train" else 1]).permutation(len(names))
+    return [names[i] for i in order]
+
+
+def _worker_init():
+    import torch  # points_in_boxes runs on the CPU; one thread per worker process
+    torch.set_num_threads(1)
+
+
+def _run(args) -> SceneResult:
+    job, dataroot = args
+    return simulate_scene(job, Path(dataroot))
+
+
+def _clean(dataroot: Path) -> None:
+    for sub in OUTPUTS:
+        path = dataroot / sub
+        if path.exists():
+            log.info("replacing %s", path)
+            shutil.rmtree(path)
+
+
+def default_workers() -> int:
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:
+        n = os.cpu_count() or 1
+    return max(1, min(8, n))
+
+
+def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_val: int = DEFAULT_VAL,
+                      workers: int | None = None, progress: bool = True) -> Summary:
+    """Write the dataroot; returns a summary. Same arguments, same bytes (any ``workers``)."""
+    dataroot = Path(dataroot)
+    if n_train <= 0 or n_val <= 0:
+        raise ValueError(f"need positive command counts, got train={n_train} val={n_val}")
+    workers = workers or default_workers()
+    start = time.time()
+    dataroot.mkdir(parents=True, exist_ok=True)
+    _clean(dataroot)
+    wanted = {"train": n_train, "val": n_val}
+    names = {s: scene_names(seed, s) for s in wanted}
+    results: dict[str, list[SceneResult]] = {"train": [], "val": []}
+    got = {"train": 0, "val": 0}
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+    bar = tqdm(total=sum(math.ceil(n / EXPECTED_COMMANDS_PER_SCENE) for n in wanted.values()), unit="scene",
+               desc="simulating", disable=not progress)
+    with ctx.Pool(workers, initializer=_worker_init) if workers > 1 else _Serial() as pool:
+        while True:
+            jobs = []
+            for split, n in wanted.items():
+                missing = n - got[split]
+                if missing <= 0:
+                    continue
+                count = max(1, math.ceil(missing / EXPECTED_COMMANDS_PER_SCENE))
+                first = len(results[split])
+                if first + count > len(names[split]):
+                    raise ValueError(f"--{split} {n} needs more scenes than the {len(names[split])} nuScenes "
+                                     f"{split} scene names; ask for fewer commands")
+                jobs += [SceneJob(seed, split, i, names[split][i]) for i in range(first, first + count)]
+            if not jobs:
+                break
+            if bar.n + len(jobs) > bar.total:
+                bar.total = bar.n + len(jobs)
+                bar.refresh()
+            for res in pool.imap(_run, [(j, str(dataroot)) for j in jobs]):
+                results[res.job.split].append(res)
+                got[res.job.split] += len(res.commands)
+                bar.update(1)
+                bar.set_postfix(train=got["train"], val=got["val"])
+    bar.close()
+    summary = _write(dataroot, seed, results, wanted)
+    summary.seconds = time.time() - start
+    return summary
+
+
+class _Serial:
+    """Pool stand-in for --workers 1 (no fork, easier to debug and profile)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    @staticmethod
+    def imap(fn, items):
+        return map(fn, items)
+
+
+def _write(dataroot: Path, seed: int, results: dict, wanted: dict) -> Summary:
+    tables = W.static_tables()
+    for name in ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "instance",
+                 "sample_annotation"):
+        tables[name] = []
+    maps: dict[str, dict] = {}
+    polygons: dict[str, list] = {}
+    meta = {"seed": seed, "annotations": {}, "commands": {}}
+    commands = {}
+    for split in ("train", "val"):
+        split_cmds = []
+        for res in sorted(results[split], key=lambda r: r.job.index):
+            for name, rows in res.tables.items():
+                tables[name] += rows
+            map_token = W.token("map", res.location)
+            rec = maps.setdefault(map_token, {"category": "semantic_prior", "token": map_token,
+                                             "filename": f"maps/{map_token}.png", "log_tokens": []})
+            rec["log_tokens"].append(res.log_token)
+            polygons.setdefault(map_token, []).append(res.road_polygon)
+            meta["annotations"].update(res.meta["annotations"])
+            split_cmds += res.commands
+            meta["commands"].update(res.meta["commands"])
+        split_cmds = split_cmds[:wanted[split]]
+        for i, c in enumerate(split_cmds):
+            c["t2c_img"] = f"img_{split}_{i}.jpg"
+        commands[split] = split_cmds
+    kept = {c["command_token"] for cs in commands.values() for c in cs}
+    meta["commands"] = {k: v for k, v in meta["commands"].items() if k in kept}
+    tables["map"] = list(maps.values())
+    W.write_tables(dataroot, tables)
+    W.write_map_masks(dataroot, tables["map"], polygons)
+    for split, cs in commands.items():
+        W.write_talk2car(dataroot, split, cs)
+    W.write_json(dataroot / "sim" / "meta.json", meta)
+    return Summary({s: len(r) for s, r in results.items()}, len(tables["sample"]),
+                   {s: len(c) for s, c in commands.items()}, 0.0)

@@ -132,7 +132,7 @@ def render(scene: Scene, prims: Primitives, calib: Calibration, cam2global: np.n
     col = prims.rgb[pi, face]
     changed = (fine != mat) & (fine != M.PAINT)
     col[changed] = M.BASE_RGB[fine[changed]]
-    _windows_on_facades(col, mat, local, half, face)
+    _windows_on_facades(col, prims, pi, local, half, face)
     shade = 0.8 + 0.2 * np.clip(normal @ sun, 0.0, 1.0)
     rgb[hit] = col * shade[:, None]
 
@@ -155,10 +155,11 @@ def render(scene: Scene, prims: Primitives, calib: Calibration, cam2global: np.n
     return Render(image, visible, sil)
 
 
-def _windows_on_facades(col, mat, local, half, face):
+def _windows_on_facades(col, prims: Primitives, pi, local, half, face):
     """Rows of windows on tall building side faces (camera only), painted into ``col`` in place."""
-    facade = np.nonzero(((mat == M.CONCRETE) | (mat == M.BRICK_FACADE)) & (face < 4))[0]
-    facade = facade[half[facade, 2] > 2.5]
+    facade_prim = ((prims.owner < 0) & (prims.half[:, 2] > 2.5)
+                   & np.isin(prims.material[:, 2], (M.CONCRETE, M.BRICK_FACADE)))
+    facade = np.nonzero(facade_prim[pi] & (face < 4))[0]
     if len(facade) == 0:
         return
     along = np.where(face[facade] < 2, local[facade, 1], local[facade, 0])

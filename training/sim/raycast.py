@@ -69,17 +69,20 @@ class Primitives:
                           np.zeros((0, 6), int), np.zeros((0, 6, 3)), np.zeros(0, int))
 
 
+def _rotation(yaw: float) -> np.ndarray:
+    """Right-multiplying row vectors by this turns world axes into the primitive's (rotation by -yaw)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def _to_local(prims: Primitives, i: int, o: np.ndarray, d: np.ndarray, times):
     """Ray origins / directions into primitive i's frame (moving primitives shift the origins)."""
-    c = prims.centre[i]
     v = prims.velocity[i]
-    rel = np.atleast_2d(o - c)
+    rel = np.atleast_2d(o - prims.centre[i])
     if times is not None and (v[0] or v[1] or v[2]):
         rel = rel - np.outer(times - prims.t_ref, v)
-    cy, sy = np.cos(prims.yaw[i]), np.sin(prims.yaw[i])
-    lo = np.stack([cy * rel[:, 0] + sy * rel[:, 1], -sy * rel[:, 0] + cy * rel[:, 1], rel[:, 2]], axis=1)
-    ld = np.stack([cy * d[:, 0] + sy * d[:, 1], -sy * d[:, 0] + cy * d[:, 1], d[:, 2]], axis=1)
-    return lo, ld
+    rot = _rotation(prims.yaw[i])
+    return rel @ rot, d @ rot
 
 
 def box_distance(lo: np.ndarray, ld: np.ndarray, h: np.ndarray) -> np.ndarray:
@@ -155,10 +158,7 @@ def local_hit(prims: Primitives, i: int, o, d, t, times=None):
         face = np.zeros(len(p), dtype=int)
         n_local = p / (h * h)
         n_local /= np.linalg.norm(n_local, axis=1, keepdims=True)
-    cy, sy = np.cos(prims.yaw[i]), np.sin(prims.yaw[i])
-    n_world = np.stack([cy * n_local[:, 0] - sy * n_local[:, 1], sy * n_local[:, 0] + cy * n_local[:, 1],
-                        n_local[:, 2]], axis=1)
-    return p, face, n_world
+    return p, face, n_local @ _rotation(prims.yaw[i]).T
 
 
 @dataclass

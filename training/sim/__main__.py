@@ -53,8 +53,12 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")
-    summary = generate_dataroot(args.out, seed=args.seed, n_train=args.train, n_val=args.val,
-                                workers=args.workers, progress=not args.quiet)
+    try:
+        summary = generate_dataroot(args.out, seed=args.seed, n_train=args.train, n_val=args.val,
+                                    workers=args.workers, progress=not args.quiet)
+    except (ValueError, OSError) as err:
+        log.error("%s", err)
+        return 2
     log.info("wrote %s: %s", args.out, summary.one_line())
     return 0
 

@@ -82,6 +82,8 @@ def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_v
     dataroot = Path(dataroot)
     if n_train <= 0 or n_val <= 0:
         raise ValueError(f"need positive command counts, got train={n_train} val={n_val}")
+    if dataroot.exists() and not dataroot.is_dir():
+        raise NotADirectoryError(f"the output dataroot {dataroot} exists and is not a directory")
     workers = workers or default_workers()
     start = time.time()
     dataroot.mkdir(parents=True, exist_ok=True)
@@ -91,8 +93,10 @@ def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_v
     results: dict[str, list[SceneResult]] = {"train": [], "val": []}
     got = {"train": 0, "val": 0}
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-    bar = tqdm(total=sum(math.ceil(n / EXPECTED_COMMANDS_PER_SCENE) for n in wanted.values()), unit="scene",
-               desc="simulating", disable=not progress)
+    planned = sum(math.ceil(n / EXPECTED_COMMANDS_PER_SCENE) for n in wanted.values())
+    log.info("simulating ~%d scenes (%d train / %d val commands, seed %d) into %s with %d worker(s)",
+             planned, n_train, n_val, seed, dataroot, workers)
+    bar = tqdm(total=planned, unit="scene", desc="simulating", disable=not progress)
     with ctx.Pool(workers, initializer=_worker_init) if workers > 1 else _Serial() as pool:
         while True:
             jobs = []

@@ -94,7 +94,7 @@ def _intensity(mat: np.ndarray, cos_inc: np.ndarray, rng_m: np.ndarray, rng: np.
     retro = M.RETROREFLECTIVE[mat]
     diffuse = refl * (0.55 + 0.45 * cos_inc)
     retro_val = refl * (0.75 + 0.25 * cos_inc) * np.clip(1.0 - rng_m / 200.0, 0.3, 1.0)
-    value = np.where(retro, retro_val, diffuse) * 255.0 * rng.lognormal(0.0, 0.3, mat.shape)
+    value = np.where(retro, retro_val, diffuse) * 255.0 * rng.lognormal(0.0, 0.6, mat.shape)
     return np.clip(np.round(value), 0, 255)
 
 

@@ -344,7 +344,7 @@ def _traffic_category(rng) -> str:
 
 def _parked_category(rng) -> str:
     return str(rng.choice(["vehicle.car", "vehicle.truck", "vehicle.trailer", "vehicle.motorcycle"],
-                          p=[0.8, 0.11, 0.03, 0.06]))
+                          p=[0.78, 0.11, 0.05, 0.06]))
 
 
 def generate_scene(rng: np.random.Generator, n_samples: int) -> Scene:
@@ -373,7 +373,7 @@ def generate_scene(rng: np.random.Generator, n_samples: int) -> Scene:
     ego_lane = int(rng.integers(road.n_ego_lanes))
     ego_lane_d = float(road.signed(1, (ego_lane + 0.5) * road.lane_width))
     ego_s0 = 0.0
-    s_lo = ego_s0 - 30.0
+    s_lo = ego_s0 - 15.0  # mostly ahead: the objects of interest are in front of the camera
     s_hi = ego_s0 + ego_speed * duration + 75.0
     if rng.random() < 0.35:
         road.crosswalk_s = float(rng.uniform(ego_s0 + 15.0, s_hi - 20.0))
@@ -444,6 +444,8 @@ def _place_traffic(rng, placer: _Placer, lines: dict, ego_line: Line, ego_s_mid:
         n = int(rng.integers(0, 3)) if line is ego_line else int(rng.poisson(mean))
         for _ in range(n):
             cat = _traffic_category(rng)
+            if cat == "vehicle.bus.rigid" and rng.random() < 0.15:
+                cat = "vehicle.bus.bendy"
             attribute = "cycle.with_rider" if cat == "vehicle.motorcycle" else _vehicle_attribute(line, False)
             gap = 4.0 + abs(line.speed) * 0.8
             s_mid = ego_s_mid + float(rng.uniform(10.0, 45.0)) if line is ego_line else None

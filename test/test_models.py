@@ -318,45 +318,43 @@ def test_gradients_reach_every_parameter(encoders):
 
 # ---------------------------------------------------------------------------------------------- learning
 
-
-def _surface_points(rng, box, n):
-    x, y, z, w, l, h, yaw = box
-    dims = np.array([l, w, h])
-    u = rng.uniform(-0.5, 0.5, (n, 3)) * dims
-    face = rng.integers(0, 3, n)
-    u[np.arange(n), face] = np.sign(rng.uniform(-1, 1, n)) * dims[face] / 2
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.stack([x + c * u[:, 0] - s * u[:, 1], y + s * u[:, 0] + c * u[:, 1], z + u[:, 2],
-                     rng.uniform(0, 255, n), np.zeros(n)], 1)
+SIM_RANGE = [-14.4, 0.0, -5.0, 14.4, 43.2, 3.0]  # front of the ego, where the simulator's referred objects are
 
 
-def synthetic_scenes(seed=0, scenes=4):
-    """Scenes of a car, a truck and a pedestrian on a ground plane; two commands per scene, each
-    naming a different object, so only the language tells the targets apart."""
-    rng = np.random.default_rng(seed)
-    sizes = {"car": (1.9, 4.5, 1.6), "truck": (2.6, 8.0, 3.2), "pedestrian": (0.7, 0.7, 1.8)}
-    samples = []
-    for _ in range(scenes):
-        boxes = {name: [rng.uniform(-9, 9), rng.uniform(-9, 9), -1.8 + h / 2, w, l, h, rng.uniform(-math.pi, math.pi)]
-                 for name, (w, l, h) in sizes.items()}
-        ground = np.stack([rng.uniform(-12, 12, 1500), rng.uniform(-12, 12, 1500), rng.normal(-1.8, 0.03, 1500),
-                           rng.uniform(0, 50, 1500), np.zeros(1500)], 1)
-        cloud = np.concatenate([ground] + [_surface_points(rng, b, 300) for b in boxes.values()]).astype(np.float32)
-        for name in rng.permutation(list(sizes))[:2]:
-            samples.append((cloud, f"stop next to the {name}", np.array(boxes[name], np.float32)))
-    return samples
+def two_commands_per_keyframe(dataset, keyframes=4):
+    """8 samples: from each of 4 keyframes, two commands that refer to different objects (> 3 m apart),
+    so the point clouds repeat and only the language tells the targets apart."""
+    by_keyframe = {}
+    for i in range(len(dataset)):
+        sample = dataset[i]
+        x, y = sample.box[:2]
+        if SIM_RANGE[0] + 1 < x < SIM_RANGE[3] - 1 and SIM_RANGE[1] + 1 < y < SIM_RANGE[4] - 1:
+            by_keyframe.setdefault(sample.sample_token, []).append(sample)
+    chosen = []
+    for token in sorted(by_keyframe):
+        first, *others = by_keyframe[token]
+        second = next((s for s in others if np.hypot(*(s.box[:2] - first.box[:2])) > 3.0), None)
+        if second is not None:
+            chosen += [first, second]
+        if len(chosen) == 2 * keyframes:
+            return chosen
+    raise AssertionError(f"the simulated train split has only {len(chosen) // 2} keyframes with two distinct "
+                         f"referred objects inside {SIM_RANGE}")
 
 
-def test_overfits_eight_samples_and_language_picks_the_object():
+def test_overfits_eight_sim_samples_and_language_picks_the_object(sim_dataroot):
+    from training.dataset import Talk2CarDataset
+    from training.sample import collate
+
     torch.manual_seed(0)
-    samples = synthetic_scenes()
-    model = build_model(small_config())
-    batch = {"points": [torch.from_numpy(s[0]) for s in samples], "commands": [s[1] for s in samples],
-             "gt_boxes": torch.from_numpy(np.stack([s[2] for s in samples]))}
+    dataset = Talk2CarDataset(sim_dataroot, sim_dataroot / "talk2car" / "train_commands.json")
+    batch = collate(two_commands_per_keyframe(dataset))
+    model = build_model(small_config(point_encoder={"type": "pillars", "point_cloud_range": SIM_RANGE,
+                                                    "voxel_size": [0.6, 0.6, 8.0], "num_filters": [32]}))
     max_steps = 300
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=0.01)
     scheduler = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=3e-3, total_steps=max_steps, pct_start=0.2)
-    iou = torch.zeros(len(samples))
+    iou = torch.zeros(8)
     for step in range(1, max_steps + 1):
         model.train()
         losses = model.loss(model(batch), batch)
@@ -371,6 +369,6 @@ def test_overfits_eight_samples_and_language_picks_the_object():
             if iou.mean() > 0.8:
                 break
     assert iou.mean() > 0.7, f"mean BEV IoU {iou.mean():.3f} after {step} steps: {iou.numpy().round(2)}"
-    # the two commands of a scene share the point cloud: each must land on its own object, not the other's
+    # the two commands of a keyframe share the point cloud: each must land on its own object, not the other's
     swapped = bev_iou_paired(predicted, batch["gt_boxes"].view(-1, 2, 7).flip(1).reshape(-1, 7))
     assert (iou > swapped).all(), f"own {iou.numpy().round(2)} vs other command's object {swapped.numpy().round(2)}"

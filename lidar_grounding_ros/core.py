@@ -26,6 +26,8 @@ from typing import Optional, Sequence
 import numpy as np
 
 from lidar_grounding_ros.pointcloud2 import DEFAULT_FIELDS, CloudError, cloud_to_array
+from training.dataset import front_camera_mask
+from training.sample import GroundingSample, collate
 
 REPLACEMENT_CHARACTER = "\ufffd"
 # Image encodings the grounder converts to RGB (channels in order, bytes per pixel).
@@ -264,7 +266,7 @@ class GrounderCore:
 
         if not model_path:
             raise CheckpointError("parameter model_path is empty: pass a checkpoint directory "
-                                  "(config.json + model.safetensors), e.g. -p model_path:=/path/to/run/best")
+                                  "(config.json + model.safetensors), e.g. -p model_path:=runs/mssg/model")
         path = Path(model_path).expanduser()
         try:
             config = load_config_of(path)
@@ -272,6 +274,19 @@ class GrounderCore:
         except Exception as e:  # noqa: BLE001 - any failure to load is reported the same way
             raise CheckpointError(f"cannot load the checkpoint {path}: {e}") from e
         return cls(model, config, params, device=device, logger=logger)
+
+    def warm_up(self) -> float:
+        """One prediction on a synthetic cloud, so the first real cloud is not slowed by lazy
+        initialisation (allocator, kernels, tokenizer caches); returns its duration in ms."""
+        rng = np.random.default_rng(0)
+        points = np.concatenate([rng.uniform(-30, 30, (4096, 2)), rng.uniform(-2, 2, (4096, 1)),
+                                 rng.uniform(0, 255, (4096, 1)), rng.integers(0, 32, (4096, 1))], axis=1)
+        if self.n_sweeps:
+            points = np.concatenate([points, np.zeros((len(points), 1))], axis=1)
+        start = time.perf_counter()
+        self.model.predict(collate([GroundingSample(command_token="warm-up", command="the car in front",
+                                                    points=points.astype(np.float32))], device=self.device))
+        return 1e3 * (time.perf_counter() - start)
 
     # ------------------------------------------------------------------ logging helpers
 
@@ -430,8 +445,6 @@ class GrounderCore:
         return points if points.flags.writeable else points.copy()
 
     def _frustum_mask(self, points: np.ndarray) -> np.ndarray:
-        from training.dataset import front_camera_mask
-
         with self._lock:
             camera, lidar_to_camera = self._camera, self._lidar_to_camera
         if camera is None:
@@ -464,15 +477,18 @@ class GrounderCore:
             image = np.zeros((camera.height, camera.width, 3), np.uint8)
         return {"image": image, "cam_intrinsic": camera.intrinsic, "lidar2cam": lidar_to_camera}
 
-    def ground(self, msg) -> Optional[Grounding]:
-        """Ground the active command in one PointCloud2; None when there is nothing to publish."""
-        from training.sample import GroundingSample, collate
+    def ground(self, msg, command: Optional[str] = None) -> Optional[Grounding]:
+        """Ground a command in one PointCloud2; None when there is nothing to publish.
 
+        ``command`` is the one that was active when the cloud arrived (the node snapshots it, so the
+        pairing of cloud and command does not depend on how long the cloud waited); by default the
+        active one. Nothing is grounded once the command has been cleared.
+        """
         start = time.perf_counter()
         stamp_ns, frame_id = _stamp_ns(msg.header), str(msg.header.frame_id)
         with self._lock:
             self._last_header = (stamp_ns, frame_id)
-            command = self._command
+            command = self._command if command is None or self._command is None else command
         if command is None:
             self.drops.add("no_command")
             self._throttled("no_command", "info", "cloud received but no command is active: waiting for one")

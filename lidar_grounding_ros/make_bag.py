@@ -8,9 +8,9 @@ off so the bag holds the FULL sweep), so boxes, points and calibration are exact
 evaluation sees. Works for the real nuScenes + Talk2Car and for the embedded dataroot of
 ``python -m training.sim``. Topics and the ground-truth convention: lidar_grounding_ros/bags.py.
 
-Each command gets a slot of ``--period`` seconds of bag time: the command first, camera data and the
-cloud ``--command-lead`` seconds later (so a node has the command before the cloud), then the
-ground truth. Choose a period longer than the model's latency. No ROS install is needed.
+Each command gets a slot of ``--period`` seconds of bag time: the command first, the camera data
+(camera_info, extrinsic, image) half a ``--command-lead`` later, the cloud ``--command-lead`` seconds
+after the command (so a node has command and camera state before the cloud), then the ground truth. Choose a period longer than the model's latency. No ROS install is needed.
 """
 from __future__ import annotations
 
@@ -89,6 +89,7 @@ def make_bag(dataroot, commands, out, version=None, limit=None, storage="mcap", 
             sample = first_sample if index == 0 else dataset[index]
             slot = start + int(round(index * period * 1e9))
             at_cloud = slot + int(round(command_lead * 1e9))
+            at_camera = slot + int(round(command_lead * 0.5e9))  # camera state well before the cloud
             lidar_stamp = int(sample.timestamp) * 1000
             cam_stamp = int(dataset.nusc.get("sample_data", sample.cam_token)["timestamp"]) * 1000
             cam_header = messages.make_header(types, cam_stamp, bags.CAMERA_FRAME)
@@ -96,12 +97,12 @@ def make_bag(dataroot, commands, out, version=None, limit=None, storage="mcap", 
             width, height = _image_size(dataset, index, sample)
             write(bags.COMMAND_TOPIC, "std_msgs/msg/String", messages.string_msg(types, sample.command), slot)
             write(bags.CAMERA_INFO_TOPIC, "sensor_msgs/msg/CameraInfo",
-                  messages.camera_info_msg(types, cam_header, sample.cam_intrinsic, width, height), at_cloud - 2)
+                  messages.camera_info_msg(types, cam_header, sample.cam_intrinsic, width, height), at_camera)
             write(bags.EXTRINSIC_TOPIC, "std_msgs/msg/Float64MultiArray",
-                  messages.matrix_msg(types, sample.lidar2cam), at_cloud - 2)
+                  messages.matrix_msg(types, sample.lidar2cam), at_camera)
             if images and sample.image is not None:
                 write(bags.IMAGE_TOPIC, "sensor_msgs/msg/Image", messages.image_msg(types, cam_header, sample.image),
-                      at_cloud - 1)
+                      at_camera + 1)
             write(bags.LIDAR_TOPIC, "sensor_msgs/msg/PointCloud2",
                   array_to_cloud(sample.points[:, :len(DEFAULT_FIELDS)], lidar_header, DEFAULT_FIELDS, types=types),
                   at_cloud)

@@ -80,19 +80,22 @@ class GrounderNode(Node):
             f"model {value('model_path').value} on {value('device').value}; front-camera filter "
             f"{'on' if self.core.front_camera_filter else 'off'}; fields {list(params.fields)}; "
             f"min_score {params.min_score}")
+        self.get_logger().info(f"warm-up prediction: {self.core.warm_up():.0f} ms")
         self.types = messages.rclpy_types()
         self._slot = LatestSlot()
         self._running = True
 
         self.marker_pub = self.create_publisher(self.types.Marker, "grounding/marker", MARKER_QOS)
         self.markers_pub = self.create_publisher(self.types.MarkerArray, "grounding/markers", MARKER_QOS)
-        self.create_subscription(self.types.PointCloud2, "points", self._on_cloud, qos_profile_sensor_data)
+        # The executor serves ready subscriptions in creation order: command and camera state first,
+        # so a cloud that arrives together with them is grounded with the new state.
         self.create_subscription(self.types.String, "command", self._on_command, COMMAND_QOS)
         self.create_subscription(self.types.CameraInfo, "camera_info", self.core.set_camera_info,
                                  qos_profile_sensor_data)
-        self.create_subscription(self.types.Image, "image", self.core.add_image, qos_profile_sensor_data)
         self.create_subscription(self.types.Float64MultiArray, "lidar_to_camera",
                                  lambda msg: self.core.set_lidar_to_camera(msg.data), COMMAND_QOS)
+        self.create_subscription(self.types.Image, "image", self.core.add_image, qos_profile_sensor_data)
+        self.create_subscription(self.types.PointCloud2, "points", self._on_cloud, qos_profile_sensor_data)
         self.create_timer(value("drop_report_period").value, self._report_drops)
         self._worker = threading.Thread(target=self._work, name="grounder-worker", daemon=True)
         self._worker.start()
@@ -100,7 +103,7 @@ class GrounderNode(Node):
     # -------------------------------------------------------------- callbacks (executor thread)
 
     def _on_cloud(self, msg) -> None:
-        if self._slot.put((time.perf_counter(), msg)):
+        if self._slot.put((time.perf_counter(), msg, self.core.command)):
             self.core.drops.add("stale")
             self.get_logger().debug("a cloud was replaced by a newer one before grounding (model slower than "
                                     "the cloud rate)")
@@ -122,10 +125,10 @@ class GrounderNode(Node):
             item = self._slot.take(timeout=0.5)
             if item is None:
                 continue
-            received_at, msg = item
+            received_at, msg, command = item
             waited_ms = 1e3 * (time.perf_counter() - received_at)
             try:
-                result = self.core.ground(msg)
+                result = self.core.ground(msg, command)
             except Exception as e:  # noqa: BLE001 - a model failure on one cloud must not kill the node
                 self.core.drops.add("model_error")
                 self.get_logger().error(f"grounding failed on a cloud: {type(e).__name__}: {e}")

@@ -359,3 +359,14 @@ def test_a_box_is_not_published_after_the_command_was_cleared(model, real_frame)
     core.model = type("Wrapped", (), {"predict": staticmethod(predict_then_clear)})()
     assert core.ground(cloud(real_frame["points"][:3000])) is None
     assert core.drops.total["command_cleared"] == 1
+
+
+def test_a_cloud_is_grounded_with_the_command_active_when_it_arrived(model, real_frame):
+    core = make_core(model)
+    core.set_command("the new command")
+    points = real_frame["points"][:3000]
+    result = core.ground(cloud(points), command="the command at arrival")
+    assert result.command == "the command at arrival"
+    np.testing.assert_allclose(result.box, direct_prediction(model, points, "the command at arrival")[0], atol=1e-5)
+    core.set_command("")
+    assert core.ground(cloud(points), command="the command at arrival") is None  # cleared since: nothing

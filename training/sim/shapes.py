@@ -57,7 +57,8 @@ COLOUR_WEIGHTS: dict[str, dict[str, float]] = {
     "movable_object.trafficcone": {"orange": 100},
     "movable_object.barrier": {"white": 30, "red": 25, "yellow": 20, "orange": 15, "grey": 10},
 }
-TROUSERS_RGB = np.array([(40, 50, 80), (30, 30, 33), (70, 70, 72), (150, 130, 100)], dtype=np.float64)
+# Trousers in colours of their own, so that a person's colour is their top's.
+TROUSERS_RGB = np.array([(40, 50, 80), (70, 74, 52), (150, 130, 100)], dtype=np.float64)
 RIDER_DARK_RGB = np.array((38, 38, 42.0))
 
 

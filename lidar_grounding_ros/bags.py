@@ -2,14 +2,16 @@
 
 Topics of a grounding bag (one time slot per command, in the command file's order):
 
-| topic | type | content |
-|---|---|---|
-| ``/command`` | std_msgs/String | the command text (first in its slot) |
-| ``/CAM_FRONT/camera_info`` | sensor_msgs/CameraInfo | K, image size (frame ``CAM_FRONT``) |
-| ``/CAM_FRONT/lidar_to_camera`` | std_msgs/Float64MultiArray | 4x4 row-major LiDAR -> CAM_FRONT, the exact matrix the offline loader uses for that sample |
-| ``/CAM_FRONT/image_raw`` | sensor_msgs/Image | rgb8 (unless --no-images) |
-| ``/LIDAR_TOP`` | sensor_msgs/PointCloud2 | the full sweep: float32 x, y, z, intensity, ring; frame ``LIDAR_TOP``; stamp = the dataset's LiDAR timestamp |
-| ``/ground_truth`` | visualization_msgs/Marker | the referred box as a grounding CUBE (ns ``ground_truth``, id = command index, the cloud's header); its text is JSON with the evaluation annotation record (``command_token``, ``command``, ``category``, ``center``, ``size``, ``yaw``, ``tags``) |
+- ``/command`` (std_msgs/String): the command text, first in its slot.
+- ``/CAM_FRONT/camera_info`` (sensor_msgs/CameraInfo): K and the image size, frame ``CAM_FRONT``.
+- ``/CAM_FRONT/lidar_to_camera`` (std_msgs/Float64MultiArray): 4x4 row-major LiDAR -> CAM_FRONT, the exact
+  matrix the offline loader uses for that sample (it includes the ego motion between the two timestamps).
+- ``/CAM_FRONT/image_raw`` (sensor_msgs/Image): rgb8, unless ``--no-images``.
+- ``/LIDAR_TOP`` (sensor_msgs/PointCloud2): the full sweep, float32 x, y, z, intensity, ring; frame
+  ``LIDAR_TOP``; stamp = the dataset's LiDAR timestamp.
+- ``/ground_truth`` (visualization_msgs/Marker): the referred box as a grounding CUBE (ns ``ground_truth``,
+  id = command index, the cloud's header); its text is JSON holding the evaluation annotation record
+  (``command_token``, ``command``, ``category``, ``center``, ``size``, ``yaw``, ``tags``).
 
 The bag's metadata ``custom_data`` holds ``lidar_to_camera`` (JSON, 16 floats): the static
 calibrated extrinsic (LiDAR -> ego -> CAM_FRONT, no ego motion) of the first command's log, for a

@@ -216,15 +216,18 @@ def run(model_dir, duration_s: float = 5.0, rates=(10.0, 20.0), threads: int = 2
 
 
 def format_table(rows) -> str:
-    head = (f"{'rate':>5} {'pub':>5} {'grounded':>8} {'delivery':>8} {'lat p50':>8} {'lat p95':>8} "
-            f"{'1st/2nd half':>13} {'model':>7} {'wait':>6} {'prep':>5} {'overhead p50/p95':>16} {'RSS MB start/end/peak':>22}")
-    lines = [head]
+    columns = [("rate", 5, "{rate_hz:5.0f}"), ("pub", 5, "{published:5d}"), ("grounded", 8, "{grounded:8d}"),
+               ("delivery", 8, "{delivery_pct:7.0f}%"), ("lat p50", 8, "{latency_ms_p50:8.1f}"),
+               ("lat p95", 8, "{latency_ms_p95:8.1f}"),
+               ("1st/2nd half", 13, "{latency_ms_first_half_p50:6.1f}/{latency_ms_second_half_p50:<6.1f}"),
+               ("model", 7, "{model_ms_p50:7.1f}"), ("wait", 6, "{wait_ms_p50:6.1f}"),
+               ("prep", 5, "{preprocess_ms_p50:5.1f}"),
+               ("overhead p50/p95", 16, "{overhead_ms_p50:7.2f}/{overhead_ms_p95:<8.2f}"),
+               ("RSS MB start/end/peak", 22, "{rss_mb_start:10.0f}/{rss_mb_end:.0f}/{rss_mb_peak:.0f}")]
+    lines = [" ".join(f"{name:>{width}}" for name, width, _ in columns)]
     for r in rows:
-        lines.append(f"{r['rate_hz']:5.0f} {r['published']:5d} {r['grounded']:8d} {100 * r['delivery_rate']:7.0f}% "
-                     f"{r['latency_ms_p50']:8.1f} {r['latency_ms_p95']:8.1f} "
-                     f"{r['latency_ms_first_half_p50']:6.1f}/{r['latency_ms_second_half_p50']:<6.1f} "
-                     f"{r['model_ms_p50']:7.1f} {r['wait_ms_p50']:6.1f} {r['preprocess_ms_p50']:5.1f} {r['overhead_ms_p50']:7.2f}/{r['overhead_ms_p95']:<8.2f} "
-                     f"{r['rss_mb_start']:7.0f}/{r['rss_mb_end']:.0f}/{r['rss_mb_peak']:.0f}")
+        values = dict(r, delivery_pct=100 * r["delivery_rate"])
+        lines.append(" ".join(fmt.format(**values) for _, _, fmt in columns))
     return "\n".join(lines)
 
 

@@ -52,7 +52,7 @@ def _layouts(sweep: np.ndarray):
     rng = np.random.default_rng(0)
     organised = sweep[rng.integers(0, n, rows * cols)].copy()
     organised[rng.random(rows * cols) < 0.2, :3] = np.nan  # no-return pixels
-    yield (f"organised 64x1024, 20% NaN, uint8/uint16, row padding",
+    yield ("organised 64x1024, 20% NaN, uint8/uint16, row padding",
            array_to_cloud(organised, header, types=types, datatypes=[7, 7, 7, 2, 4], point_step=16, height=rows,
                           row_step=16 * cols + 64))
 

@@ -10,7 +10,8 @@ evaluation sees. Works for the real nuScenes + Talk2Car and for the embedded dat
 
 Each command gets a slot of ``--period`` seconds of bag time: the command first, the camera data
 (camera_info, extrinsic, image) half a ``--command-lead`` later, the cloud ``--command-lead`` seconds
-after the command (so a node has command and camera state before the cloud), then the ground truth. Choose a period longer than the model's latency. No ROS install is needed.
+after the command (so a node has command and camera state before the cloud), then the ground truth.
+Choose a period longer than the model's latency. No ROS install is needed.
 """
 from __future__ import annotations
 

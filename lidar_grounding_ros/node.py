@@ -159,8 +159,13 @@ class GrounderNode(Node):
 
 
 def main(args=None) -> int:
+    argv = list(args if args is not None else sys.argv)
+    own = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
+    if "-h" in own or "--help" in own:
+        print(__doc__)
+        return 0
     ensure_ros_env()
-    rclpy.init(args=args if args is not None else sys.argv)
+    rclpy.init(args=argv)
     node = None
     try:
         node = GrounderNode()

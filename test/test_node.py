@@ -26,7 +26,7 @@ rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not i
 from lidar_grounding_ros import messages  # noqa: E402
 from lidar_grounding_ros.node import COMMAND_QOS, MARKER_QOS  # noqa: E402
 from lidar_grounding_ros.pointcloud2 import array_to_cloud  # noqa: E402
-from test_node_core import INFO, SWEEP, TINY_CONFIG, direct_prediction  # noqa: E402
+from test_node_core import SWEEP, TINY_CONFIG, direct_prediction  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 NODE_START_TIMEOUT_S = 90.0

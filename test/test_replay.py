@@ -82,7 +82,8 @@ def test_replayed_bag_gives_the_offline_boxes(sim_dataroot, tmp_path, ros_env):
         with open(node_log, "w") as log:
             node = subprocess.Popen(
                 [sys.executable, "-m", "lidar_grounding_ros.node", "--ros-args", "-p", f"model_path:={model}",
-                 "-p", "num_threads:=2", "-p", "drop_report_period:=1.0", "-r", "points:=/LIDAR_TOP", "-r", "command:=/command",
+                 "-p", "num_threads:=2", "-p", "drop_report_period:=1.0",
+                 "-r", "points:=/LIDAR_TOP", "-r", "command:=/command",
                  "-r", "camera_info:=/CAM_FRONT/camera_info", "-r", "image:=/CAM_FRONT/image_raw",
                  "-r", "lidar_to_camera:=/CAM_FRONT/lidar_to_camera"],
                 cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)

@@ -6,9 +6,11 @@
 The message is reliable + transient-local (depth 1), like the node's subscription, so a node that
 starts later still receives it while this process lives: it waits for a subscriber (``--wait``
 seconds, default 5) and then keeps the command available for ``--hold`` seconds. With a ROS install
-the equivalent is:
+the equivalent is below; the durability flag is required: the node's transient-local subscription
+does not match ros2 topic pub's default volatile publisher (DDS reports incompatible QoS, nothing
+arrives):
 
-    ros2 topic pub --once --qos-durability transient_local --qos-reliability reliable \\
+    ros2 topic pub --once --keep-alive 5 --qos-durability transient_local --qos-reliability reliable \\
         /command std_msgs/msg/String "{data: 'park behind the white truck on the right'}"
 """
 from __future__ import annotations

@@ -282,3 +282,27 @@ def test_say_reaches_a_late_subscriber(ros_env):
             echo.close()
     assert echo.commands == ["park behind the bus"], err
     assert say.returncode == 0 and "1 subscriber" in out, out + err
+
+
+def test_fastdds_profile_keeps_large_samples_in_shared_memory_and_udp_on_loopback():
+    import xml.etree.ElementTree as ET
+
+    from lidar_grounding_ros.dds import FASTDDS_PROFILE, PROFILE_VARIABLES
+
+    ns = {"f": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+    root = ET.parse(FASTDDS_PROFILE).getroot()
+    transports = {t.find("f:transport_id", ns).text: t for t in root.iterfind(".//f:transport_descriptor", ns)}
+    shm = [t for t in transports.values() if t.find("f:type", ns).text == "SHM"]
+    udp = [t for t in transports.values() if t.find("f:type", ns).text == "UDPv4"]
+    assert len(shm) == 1 and int(shm[0].find("f:segment_size", ns).text) >= 8 * 700_000  # several clouds
+    assert [a.text for a in udp[0].iterfind("f:interfaceWhiteList/f:address", ns)] == ["127.0.0.1"]
+    participant = root.find("f:participant", ns)
+    assert participant.get("is_default_profile") == "true"
+    assert participant.find("f:rtps/f:useBuiltinTransports", ns).text == "false"
+    assert sorted(t.text for t in participant.iterfind("f:rtps/f:userTransports/f:transport_id", ns)) == \
+        sorted(transports)
+    env = with_dds_defaults({"ROS_DOMAIN_ID": "7"})
+    assert env["RMW_IMPLEMENTATION"] == "rmw_fastrtps_cpp" and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    assert all(env[v] == str(FASTDDS_PROFILE) for v in PROFILE_VARIABLES)
+    mine = with_dds_defaults({"FASTRTPS_DEFAULT_PROFILES_FILE": "/my/profile.xml"})
+    assert mine["FASTRTPS_DEFAULT_PROFILES_FILE"] == "/my/profile.xml" and "FASTDDS_DEFAULT_PROFILES_FILE" not in mine

@@ -29,7 +29,7 @@ import threading
 import time
 
 import rclpy
-from rclpy.exceptions import ParameterUninitializedException
+from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -170,7 +170,7 @@ def main(args=None) -> int:
     try:
         node = GrounderNode()
         rclpy.spin(node)
-    except (CheckpointError, ParameterError) as e:
+    except (CheckpointError, ParameterError, InvalidParameterTypeException) as e:
         rclpy.logging.get_logger("grounder").fatal(str(e))
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -210,15 +210,19 @@ def test_node_end_to_end(checkpoint, tester, ros_env, nuscenes_samples_dir, tmp_
     assert code == 0, f"the node exited with {code} on SIGINT\n{node_log()}"
 
 
-def test_node_exits_nonzero_on_a_missing_or_corrupt_checkpoint(ros_env, tmp_path, checkpoint):
+def test_node_exits_nonzero_on_a_bad_checkpoint_or_parameter(ros_env, tmp_path, checkpoint):
     import shutil
 
     corrupt = tmp_path / "corrupt"
     shutil.copytree(checkpoint[0], corrupt)
     (corrupt / "config.json").write_text("{not json")
-    for path, expected in ((tmp_path / "missing", "does not exist"), (corrupt, "not valid JSON")):
-        done = subprocess.run([sys.executable, "-m", "lidar_grounding_ros.node", "--ros-args",
-                               "-p", f"model_path:={path}"], cwd=REPO, env=ros_env, capture_output=True,
-                              text=True, timeout=120)
+    cases = [(["-p", f"model_path:={tmp_path / 'missing'}"], "cannot load the checkpoint", "does not exist"),
+             (["-p", f"model_path:={corrupt}"], "cannot load the checkpoint", "not valid JSON"),
+             (["-p", f"model_path:={checkpoint[0]}", "-p", "lidar_to_camera:=[1.0, 2.0]"], "lidar_to_camera",
+              "16 floats"),
+             (["-p", f"model_path:={checkpoint[0]}", "-p", "min_score:=1"], "min_score", "expecting type 'DOUBLE'")]
+    for args, what, expected in cases:
+        done = subprocess.run([sys.executable, "-m", "lidar_grounding_ros.node", "--ros-args", *args], cwd=REPO,
+                              env=ros_env, capture_output=True, text=True, timeout=120)
         assert done.returncode == 2, done.stdout + done.stderr
-        assert "cannot load the checkpoint" in done.stderr and expected in done.stderr, done.stderr
+        assert what in done.stderr and expected in done.stderr, done.stderr

@@ -1,8 +1,9 @@
 """python -m training.sim --out DIR: write the embedded nuScenes-format dataroot with Talk2Car commands.
 
 Defaults are sized for the project's main job (simulate + train MSSG on 2 CPU cores within 15
-minutes): --train 2000 / --val 400 commands take ~45 + ~9 scenes of 10-14 keyframes (~4.5 commands
-per keyframe), about 1.5 minutes with 2 workers, and are enough for a model to learn grounding.
+minutes): --train 2000 / --val 400 commands take ~40 + ~8 scenes of 10-14 keyframes (~550 keyframes,
+~4.4 commands each), ~100 CPU-seconds, i.e. about a minute with 2 workers on 2 free cores, and are
+enough for a model to learn grounding.
 """
 from __future__ import annotations
 
@@ -34,10 +35,10 @@ def parse_args(argv=None) -> argparse.Namespace:
             "always gives byte-identical files."),
         epilog=(
             f"Defaults: --train {DEFAULT_TRAIN} --val {DEFAULT_VAL}. Sized for the main job (generation + MSSG "
-            "training on 2 CPU cores within 15 minutes): ~45 train + ~9 val scenes of 10-14 keyframes at 2 Hz, "
-            "3-6 commands per keyframe, about 1.5 minutes with 2 workers. That is enough commands for a model "
-            "to learn grounding by class, colour, side, distance and relations; benchmark with "
-            "`python -m training.sim.benchmark`."),
+            "training on 2 CPU cores within 15 minutes): ~40 train + ~8 val scenes of 10-14 keyframes at 2 Hz "
+            "(~550 keyframes, 3-6 commands each), ~100 CPU-seconds, so about a minute with 2 workers on 2 free "
+            "cores (~0.5 GB on disk). That is enough commands for a model to learn grounding by class, colour, "
+            "side, distance and relations; measure with `python -m training.sim.benchmark`."),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", required=True, type=Path, help="dataroot to write (created; our sub-folders are replaced)")
     p.add_argument("--seed", type=int, default=0, help="random seed: same seed, same files")

@@ -248,11 +248,12 @@ def identifies(program: Program, target: ObjectView, objects: list[ObjectView]) 
 
 
 # ------------------------------------------------------------------------------------------------
-# Program search: the fewest attributes that identify the target
+# Program search: irreducible programs that identify the target
 # ------------------------------------------------------------------------------------------------
 
-# Preference among equally short programs (higher = preferred). Colour is favoured: in real
-# Talk2Car ~30 % of the commands name a colour.
+# Weights when choosing among a target's irreducible programs (per attribute used, times
+# _COST_DECAY per attribute). Tuned so that a default run has ~1/3 colour commands (real Talk2Car
+# val: 30 %) and side / ordinal / relation each in ~20-30 % of the commands.
 _PREFERENCE = {"colour": 0.35, "side": 3.0, "ordinal": 0.3, "far": 0.6, "size": 1.0, "relation": 1.5}
 _COST_DECAY = 0.5   # each extra attribute halves a program's chance
 

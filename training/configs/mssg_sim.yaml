@@ -1,0 +1,28 @@
+# The embedded default: MSSG on the simulator's dataroot (python -m training.sim --out data/sim),
+# sized to train on 2 CPU cores inside the main job's budget.
+_base_: mssg_base.yaml
+data:
+  dataroot: data/sim
+model:
+  point_encoder:
+    type: pillars
+    point_cloud_range: [-20.0, 0.0, -5.0, 20.0, 60.0, 3.0]   # the CAM_FRONT frustum, where referred objects are
+    voxel_size: [0.5, 0.5, 8.0]
+    num_filters: [32]
+  bev_backbone:
+    layer_nums: [2, 3]
+    layer_strides: [2, 2]
+    num_filters: [32, 64]
+    upsample_strides: [1, 2]
+    num_upsample_filters: [64, 64]
+  fusion:
+    channels: 64
+  wsa:
+    num_heads: 4
+  head:
+    head_channels: 32
+    sub_head_convs: 1
+train:
+  epochs: 4
+  batch_size: 4
+  lr: 0.002

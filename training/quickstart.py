@@ -1,0 +1,108 @@
+"""The main job on the embedded default: simulate, train MSSG, evaluate, draw, print the table.
+
+    python -m training.quickstart --out runs/quickstart
+
+Steps (each skipped when its output already exists, so a rerun resumes):
+1. `python -m training.sim --out OUT/sim` (the embedded nuScenes-format dataroot),
+2. `python -m training.train --config mssg_sim.yaml --out OUT/mssg`,
+3. `python -m training.evaluate` on val, plain and with --shuffle-commands (does the language matter?),
+4. a gallery of BEV pictures (best and worst cases) and the README pictures,
+5. the Table 2-style table, printed and written to OUT/table.md.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+log = logging.getLogger("training.quickstart")
+
+
+def run_step(name: str, cmd: list[str], done: Path | None = None) -> float:
+    if done is not None and done.exists():
+        log.info("[%s] already done (%s exists), skipping", name, done)
+        return 0.0
+    log.info("[%s] %s", name, " ".join(cmd))
+    t0 = time.time()
+    subprocess.run(cmd, check=True)
+    elapsed = time.time() - t0
+    log.info("[%s] done in %.0f s", name, elapsed)
+    return elapsed
+
+
+def table_markdown(rows: list[tuple[str, dict]]) -> str:
+    lines = ["| Method | BEV AP@A | BEV AP@B | 3D AP@A | 3D AP@B | commands |",
+             "|---|---|---|---|---|---|"]
+    for name, r in rows:
+        lines.append(f"| {name} | {r['bev_ap']['A']:.1f} | {r['bev_ap']['B']:.1f} | {r['3d_ap']['A']:.1f} | "
+                     f"{r['3d_ap']['B']:.1f} | {r['num_commands']} |")
+    return "\n".join(lines)
+
+
+def tag_markdown(result: dict) -> str:
+    lines = ["| tag | commands | BEV AP@A | BEV AP@B | 3D AP@A | 3D AP@B |", "|---|---|---|---|---|---|"]
+    for tag, r in sorted(result.get("by_tag", {}).items()):
+        lines.append(f"| {tag} | {r['count']} | {r['bev_ap']['A']:.1f} | {r['bev_ap']['B']:.1f} | "
+                     f"{r['3d_ap']['A']:.1f} | {r['3d_ap']['B']:.1f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m training.quickstart", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("runs/quickstart"), help="output folder")
+    p.add_argument("--config", default="mssg_sim.yaml", help="training config")
+    p.add_argument("--seed", type=int, default=0, help="simulator seed")
+    p.add_argument("--set", dest="overrides", action="append", default=[], help="training config overrides")
+    p.add_argument("--gallery", type=int, default=6, help="best and worst cases to draw")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    py = sys.executable
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    sim, run = out / "sim", out / "mssg"
+    timings = {}
+    timings["simulate"] = run_step("simulate", [py, "-m", "training.sim", "--out", str(sim), "--seed", str(args.seed)],
+                                   done=sim / "talk2car" / "val_commands.json")
+    train_cmd = [py, "-m", "training.train", "--config", args.config, "--out", str(run), "--dataroot", str(sim)]
+    for item in args.overrides:
+        train_cmd += ["--set", item]
+    if (run / "last" / "model.safetensors").exists() and not (run / "done").exists():
+        train_cmd.append("--resume")
+    timings["train"] = run_step("train", train_cmd, done=run / "done")
+    (run / "done").touch()
+    ann = out / "val_annotations.json"
+    run_step("annotations", [py, "-m", "training.annotations", "--dataroot", str(sim), "--commands",
+                             str(sim / "talk2car" / "val_commands.json"), "--out", str(ann)], done=ann)
+    evals = {}
+    for name, extra in (("plain", []), ("shuffled", ["--shuffle-commands"])):
+        target = out / f"eval_{name}.json"
+        cmd = [py, "-m", "training.evaluate", "--checkpoint", str(run / "model"), "--dataroot", str(sim),
+               "--split", "val", "--json", str(target)] + extra
+        if name == "plain":
+            cmd += ["--predictions-out", str(out / "val_predictions.json")]
+        timings[f"evaluate_{name}"] = run_step(f"evaluate ({name})", cmd, done=target)
+        evals[name] = json.loads(target.read_text())
+    from training.gallery import write_gallery
+
+    write_gallery(sim, ann, out / "val_predictions.json", out / "gallery", per_side=args.gallery)
+    table = "\n\n".join([
+        "## MSSG on the embedded default (val)",
+        table_markdown([("MSSG", evals["plain"]), ("MSSG, shuffled commands", evals["shuffled"])]),
+        "### By tag", tag_markdown(evals["plain"]),
+        "timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items() if v),
+    ])
+    (out / "table.md").write_text(table + "\n")
+    print("\n" + table + "\n")
+    print(f"gallery: {out / 'gallery'}  model: {run / 'model'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

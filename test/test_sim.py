@@ -238,6 +238,43 @@ def test_sweep_statistics_like_the_real_sensor(nusc, sim_dataroot):
         assert 3 <= np.median(p[ground, 3]) <= 30  # asphalt is dark to the LiDAR
 
 
+def test_rendered_objects_lie_inside_their_projected_boxes():
+    """Camera rays and the pinhole model agree: an object's pixels fall in its projected 3D box."""
+    from training.sim.calibration import camera_offset_s, sample_calibration
+    from training.sim.camera import render
+    from training.sim.raycast import Primitives
+    from training.sim.scene import generate_scene
+
+    rng = np.random.default_rng(5)
+    scene, calib = generate_scene(rng, 10), sample_calibration(rng)
+    checked = 0
+    for t in scene.keyframe_times[::3]:
+        t_cam = float(t - camera_offset_s(rng))
+        prims = Primitives.concat([scene.object_primitives(t_cam), scene.clutter])
+        prims.t_ref = t_cam
+        cam2global = scene.ego_matrix(t_cam) @ calib.cam2ego
+        out = render(scene, prims, calib, cam2global, rng, np.array([0.0, 0.0, 1.0]))
+        world2cam = np.linalg.inv(cam2global)
+        for obj in scene.objects:
+            rows, cols = np.nonzero(out.owner == obj.index)
+            if len(rows) < 50:
+                continue
+            centre, yaw, _ = obj.pose(scene.road, t_cam)
+            box = Box(centre.tolist(), list(obj.size), Quaternion(axis=[0, 0, 1], angle=yaw))
+            corners = world2cam[:3, :3] @ box.corners() + world2cam[:3, 3:4]
+            if corners[2].min() < 0.5:
+                continue
+            uv = calib.K @ corners
+            uv = uv[:2] / uv[2]
+            u = (cols + 0.5) / out.scale - 0.5          # render pixel centres in image pixels
+            v = (rows + 0.5) / out.scale - 0.5
+            inside = ((u >= uv[0].min() - 1) & (u <= uv[0].max() + 1) & (v >= uv[1].min() - 1)
+                      & (v <= uv[1].max() + 1))
+            assert inside.all(), (obj.category, 1 - inside.mean())
+            checked += 1
+    assert checked >= 10
+
+
 def test_image_shows_the_referred_colour_in_its_2d_box(nusc, sim_dataroot, commands, meta):
     """Commands that name the target's colour: it is the commonest object colour in the 2d box."""
     names = list(M.COLOURS)

@@ -31,6 +31,8 @@ class Render:
     image: np.ndarray           # (900, 1600, 3) uint8 RGB
     visible_px: dict            # object index -> pixels showing it (full-resolution units)
     silhouette_px: dict         # object index -> pixels it would cover unoccluded
+    owner: np.ndarray           # (h, w) at render resolution: object index per pixel, -1 elsewhere
+    scale: float                # render pixels per image pixel
 
 
 @functools.lru_cache(maxsize=8)
@@ -149,10 +151,12 @@ def render(scene: Scene, prims: Primitives, calib: Calibration, cam2global: np.n
 
     px = 1.0 / (scale * scale)
     owner = prims.owner[pi]
+    owner_map = np.full(h * w, -1, dtype=np.int64)
+    owner_map[hit] = np.maximum(owner, -1)
     ids, counts = np.unique(owner[owner >= 0], return_counts=True)
     visible = {int(i): float(c * px) for i, c in zip(ids, counts)}
     sil = {int(k): float(len(v) * px) for k, v in silhouettes.items() if k >= 0}
-    return Render(image, visible, sil)
+    return Render(image, visible, sil, owner_map.reshape(h, w), scale)
 
 
 def _windows_on_facades(col, prims: Primitives, pi, local, half, face):

@@ -3,7 +3,7 @@
 Each block: ``U = X + Attn(X)``, ``X' = LN(U + MLP(LN(U)))``, where Attn is multi-head scaled
 dot-product attention inside non-overlapping ``window x window`` windows (the map is zero-padded to a
 multiple of the window, padded cells are masked out as keys) and the MLP is SegFormer's Mix-FFN:
-1x1 -> 3x3 conv (depthwise or full) -> GELU -> 1x1, the 3x3 conv widening the receptive field
+linear -> 3x3 conv (depthwise or full) -> GELU -> linear, the 3x3 conv widening the receptive field
 across windows.
 
 Keys (``model.wsa``): ``num_blocks`` (2), ``window_size`` (9), ``num_heads`` (4), ``mlp_ratio`` (2),
@@ -30,7 +30,8 @@ class WindowAttention(nn.Module):
         b, h, w, c = x.shape
         s = self.window
         pad_h, pad_w = (-h) % s, (-w) % s
-        x = F.pad(x, (0, 0, 0, pad_w, 0, pad_h))
+        if pad_h or pad_w:
+            x = F.pad(x, (0, 0, 0, pad_w, 0, pad_h))
         hp, wp = h + pad_h, w + pad_w
         windows = x.view(b, hp // s, s, wp // s, s, c).permute(0, 1, 3, 2, 4, 5).reshape(-1, s * s, c)
         qkv = self.qkv(windows).view(len(windows), s * s, 3, self.num_heads, c // self.num_heads)
@@ -52,13 +53,14 @@ class MixFFN(nn.Module):
         super().__init__()
         if conv not in ("depthwise", "full"):
             raise ValueError(f"wsa.mlp_conv must be 'depthwise' or 'full', got {conv!r}")
-        self.fc1 = nn.Conv2d(dim, hidden, 1)
+        self.fc1 = nn.Linear(dim, hidden)
         self.conv = nn.Conv2d(hidden, hidden, 3, padding=1, groups=hidden if conv == "depthwise" else 1)
-        self.fc2 = nn.Conv2d(hidden, dim, 1)
+        self.fc2 = nn.Linear(hidden, dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, C, H, W) -> (B, C, H, W)."""
-        return self.fc2(F.gelu(self.conv(self.fc1(x))))
+        """(B, H, W, C) -> (B, H, W, C); the conv runs on the channels-last memory as is (no copy)."""
+        h = self.conv(self.fc1(x).permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+        return self.fc2(F.gelu(h))
 
 
 class WSABlock(nn.Module):
@@ -71,17 +73,28 @@ class WSABlock(nn.Module):
         self.mlp = MixFFN(dim, int(dim * mlp_ratio), mlp_conv)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, C, H, W) -> (B, C, H, W)."""
-        u = x.permute(0, 2, 3, 1)
-        u = u + self.attn(u)
-        mlp = self.mlp(self.norm1(u).permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
-        return self.norm2(u + mlp).permute(0, 3, 1, 2).contiguous()
+        """(B, H, W, C) -> (B, H, W, C)."""
+        u = x + self.attn(x)
+        return self.norm2(u + self.mlp(self.norm1(u)))
 
 
-def build_wsa(cfg: dict, channels: int) -> nn.Sequential:
-    cfg = dict(cfg)
-    num_blocks = int(cfg.pop("num_blocks", 2))
+class WSA(nn.Module):
+    """A stack of WSA blocks on a (B, C, H, W) map, run channels-last inside (LayerNorm and the linear
+    layers act per cell), so the only layout copy is the one at the entry."""
+
+    def __init__(self, channels: int, num_blocks: int = 2, **block_cfg):
+        super().__init__()
+        self.blocks = nn.ModuleList([WSABlock(channels, **block_cfg) for _ in range(int(num_blocks))])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = x.permute(0, 2, 3, 1).contiguous()
+        for block in self.blocks:
+            y = block(y)
+        return y.permute(0, 3, 1, 2)  # logical (B, C, H, W) in channels-last memory, which convs accept
+
+
+def build_wsa(cfg: dict, channels: int) -> WSA:
     try:
-        return nn.Sequential(*[WSABlock(channels, **cfg) for _ in range(num_blocks)])
+        return WSA(channels, **cfg)
     except TypeError as e:
         raise ValueError(f"model.wsa: {e}") from None

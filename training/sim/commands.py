@@ -477,7 +477,7 @@ class Command:
 
 # How often each class is the referred object in real Talk2Car (relative weights).
 TARGET_WEIGHT = {"car": 1.0, "pedestrian": 1.1, "truck": 1.4, "bus": 1.5, "motorcycle": 1.4, "bicycle": 1.3,
-                 "barrier": 0.5, "traffic_cone": 0.4, "trailer": 1.2, "construction_vehicle": 1.5}
+                 "barrier": 1.0, "traffic_cone": 1.0, "trailer": 1.2, "construction_vehicle": 1.5}
 
 
 def make_commands(referable: list[ObjectView], objects: list[ObjectView], n: int,

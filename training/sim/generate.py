@@ -33,6 +33,8 @@ JPEG_QUALITY = 90
 REFER_MIN_PX = 400.0
 REFER_MIN_VISIBLE = 0.4
 REFER_MIN_POINTS = 5
+REFER_MIN_POINTS_SMALL = 3         # cones and barriers are small for 32 beams: 3 points at 20 m
+SMALL_CATEGORIES = ("movable_object.trafficcone", "movable_object.barrier")
 REFER_DEPTH_M = (3.0, 55.0)
 
 
@@ -243,7 +245,8 @@ def simulate_scene(job: SceneJob, dataroot: Path) -> SceneResult:
                               tuple(obj.size), vis_px)
             views.append(view)
             if (vis_px >= REFER_MIN_PX and (sil_px and vis_px / sil_px >= REFER_MIN_VISIBLE)
-                    and n_pts >= REFER_MIN_POINTS and corners[2].min() > 0.5
+                    and n_pts >= (REFER_MIN_POINTS_SMALL if obj.category in SMALL_CATEGORIES else REFER_MIN_POINTS)
+                    and corners[2].min() > 0.5
                     and REFER_DEPTH_M[0] <= cam_box.center[2] and view.distance <= REFER_DEPTH_M[1]):
                 referable.append((view, cam_box, corners))
 

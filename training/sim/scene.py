@@ -391,7 +391,7 @@ def generate_scene(rng: np.random.Generator, n_samples: int) -> Scene:
     placer = _Placer(rng, road, s_lo, s_hi, t_mid)
     _place_traffic(rng, placer, lines, ego_line, ego_s0 + ego_speed * t_mid)
     _place_curbside(rng, placer, road, lines, s_lo, s_hi)
-    if any(road.parking) and rng.random() < 0.35:
+    if any(road.parking) and rng.random() < 0.5:
         _place_construction_zone(rng, placer, road, lines, ego_s0 + 5.0, s_hi - 35.0)
     for i, obj in enumerate(placer.objects):
         obj.index = i
@@ -501,7 +501,7 @@ def _place_construction_zone(rng, placer: _Placer, road: Road, lines: dict, s_mi
     park.occupied = [(a, c) for a, c in park.occupied if c < lo or a > hi]
     edge = Line("zone_edge", float(road.signed(side, band[0] + 0.3)), 0.0, 0.0)
     lines["zone_edge"] = edge
-    for s in np.arange(start, start + length, float(rng.uniform(3.0, 5.0))):
+    for s in np.arange(start, start + length, float(rng.uniform(2.5, 4.0))):
         placer.add("movable_object.trafficcone", edge, s_mid=float(s), gap=0.05)
     for s in (start - 1.0, start + length + 1.0):
         placer.add("movable_object.barrier", park, s_mid=s, gap=0.05,

@@ -92,7 +92,12 @@ def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_v
     names = {s: scene_names(seed, s) for s in wanted}
     results: dict[str, list[SceneResult]] = {"train": [], "val": []}
     got = {"train": 0, "val": 0}
-    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+    # forkserver: workers fork from a clean server process, never from a parent that may already run
+    # torch / OpenMP threads (forking those can deadlock); the preload keeps worker start-up cheap.
+    methods = mp.get_all_start_methods()
+    ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
+    if "forkserver" in methods:
+        ctx.set_forkserver_preload(["training.sim.generate"])
     planned = sum(math.ceil(n / EXPECTED_COMMANDS_PER_SCENE) for n in wanted.values())
     log.info("simulating ~%d scenes (%d train / %d val commands, seed %d) into %s with %d worker(s)",
              planned, n_train, n_val, seed, dataroot, workers)

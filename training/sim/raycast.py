@@ -11,7 +11,7 @@ loop runs over primitives only, never over rays.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -36,7 +36,6 @@ class Primitives:
     rgb: np.ndarray         # (P, 6, 3) float, per face camera colour
     owner: np.ndarray       # (P,) int: object index, or -1 for clutter, -2 for the ego vehicle
     t_ref: float = 0.0
-    extra: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
         return int(self.kind.shape[0])

@@ -331,9 +331,7 @@ class _Placer:
         return None
 
 
-def _vehicle_attribute(line: Line, parked: bool) -> str:
-    if parked:
-        return "vehicle.parked"
+def _moving_attribute(line: Line) -> str:
     return "vehicle.moving" if abs(line.speed) > 1e-3 else "vehicle.stopped"
 
 
@@ -446,7 +444,7 @@ def _place_traffic(rng, placer: _Placer, lines: dict, ego_line: Line, ego_s_mid:
             cat = _traffic_category(rng)
             if cat == "vehicle.bus.rigid" and rng.random() < 0.15:
                 cat = "vehicle.bus.bendy"
-            attribute = "cycle.with_rider" if cat == "vehicle.motorcycle" else _vehicle_attribute(line, False)
+            attribute = "cycle.with_rider" if cat == "vehicle.motorcycle" else _moving_attribute(line)
             gap = 4.0 + abs(line.speed) * 0.8
             s_mid = ego_s_mid + float(rng.uniform(10.0, 45.0)) if line is ego_line else None
             placer.add(cat, line, s_mid=s_mid, gap=gap, attribute=attribute, rider=True)

@@ -242,7 +242,8 @@ class GrounderCore:
         self.log = logger or logging.getLogger("lidar_grounding_ros")
         data_cfg = config.get("data", {}) if isinstance(config, dict) else {}
         self.front_camera_filter = bool(data_cfg.get("front_camera_filter", True))
-        self.uses_image = bool(data_cfg.get("load_image", False))
+        # an image branch (MSSG + Img) reads images; data.load_image says the same for other image models
+        self.uses_image = getattr(model, "image_branch", None) is not None or bool(data_cfg.get("load_image", False))
         self.n_sweeps = int(data_cfg.get("n_sweeps", 0))
         self.drops = DropCounter()
         self._lock = threading.Lock()
@@ -283,9 +284,15 @@ class GrounderCore:
                                  rng.uniform(0, 255, (4096, 1)), rng.integers(0, 32, (4096, 1))], axis=1)
         if self.n_sweeps:
             points = np.concatenate([points, np.zeros((len(points), 1))], axis=1)
+        image_inputs = {}
+        if self.uses_image:  # a grey nuScenes-sized frame, camera looking along +y, so the encoder warms up too
+            image_inputs = {"image": np.full((900, 1600, 3), 128, np.uint8),
+                            "cam_intrinsic": np.array([[1266.0, 0, 800], [0, 1266.0, 450], [0, 0, 1]]),
+                            "lidar2cam": np.array([[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]])}
         start = time.perf_counter()
         self.model.predict(collate([GroundingSample(command_token="warm-up", command="the car in front",
-                                                    points=points.astype(np.float32))], device=self.device))
+                                                    points=points.astype(np.float32), **image_inputs)],
+                                   device=self.device))
         return 1e3 * (time.perf_counter() - start)
 
     # ------------------------------------------------------------------ logging helpers
@@ -456,14 +463,17 @@ class GrounderCore:
         return front_camera_mask(points, lidar_to_camera, camera.intrinsic, (camera.width, camera.height))
 
     def _image_inputs(self, stamp_ns: int) -> dict:
-        """Image-branch inputs for a GroundingSample (the hook for checkpoints with an image branch)."""
+        """Image-branch inputs for a GroundingSample: the Image nearest in time (within image_sync_tolerance),
+        the latest camera_info and the LiDAR -> camera extrinsic; ``aug`` stays the identity. Without them
+        the sample carries no image and the model's image BEV map is zeros (logged once)."""
         if not self.uses_image:
             return {}
         with self._lock:
             camera, lidar_to_camera = self._camera, self._lidar_to_camera
         if camera is None or lidar_to_camera is None:
-            raise InputError("no_camera_info", "cloud dropped: the checkpoint has an image branch and needs "
-                             "camera_info and lidar_to_camera")
+            self._once("no_camera", "warning", "the checkpoint has an image branch but camera_info or lidar_to_camera "
+                       "is missing: grounding with a zero image BEV map (logged once)")
+            return {}
         msg = self.nearest_image(stamp_ns)
         image = None
         if msg is not None:
@@ -473,8 +483,8 @@ class GrounderCore:
                 self.drop(e)
         if image is None:
             self._once("no_image", "warning", f"no image within {self.params.image_sync_tolerance} s of a cloud: "
-                       "feeding a black image (logged once)")
-            image = np.zeros((camera.height, camera.width, 3), np.uint8)
+                       "grounding with a zero image BEV map (logged once)")
+            return {}
         return {"image": image, "cam_intrinsic": camera.intrinsic, "lidar2cam": lidar_to_camera}
 
     def ground(self, msg, command: Optional[str] = None) -> Optional[Grounding]:

@@ -3,7 +3,7 @@
 Topology, each part built from its own ``model.*`` config section:
 
     points   -> point_encoder (voxelnet | pillars) -> bev_backbone (SECOND) --\
-                                                                            fusion -> wsa blocks -> head
+    [images  -> image_encoder (ResNet) -> pseudo-cube lifting to the same grid -]- fusion -> wsa blocks -> head
     commands -> text_encoder (bert | gru) -----------------------------------/
 
 ``forward(batch)`` returns the head maps (``heatmap`` (B, 1, H, W) logits, ``offset``, ``z``, ``size``,
@@ -13,8 +13,10 @@ command at the heatmap argmax. The score is the softmax probability of that cell
 quantity the training loss maximises at the GT cell), so it lies in [0, 1] and the scores of all
 cells of a map sum to 1.
 
-Extra batch keys (``images``, ``cam_intrinsics``, ``lidar2cam``, ``aug``) are accepted and unused:
-an image branch adds its BEV map to the list passed to the fusion.
+With a ``model.image_encoder`` section the model has an image branch (MSSG + Img, Sec. 3.4,
+``models.image_lifting``): it reads ``images``, ``cam_intrinsics``, ``lidar2cam`` and ``aug`` from the batch
+and appends its BEV map to the list passed to the fusion; a batch without ``images`` gets a zero image BEV
+map (logged once). Without the section those keys are accepted and unused.
 """
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ from torch import nn
 from models.bev_backbone import build_bev_backbone
 from models.fusion import build_fusion
 from models.heads import CenterGridCoder, build_head
+from models.image_lifting import ImageBEVBranch, build_image_branch
 from models.point_encoders import build_point_encoder
 from models.text_encoders import build_text_encoder
 from models.wsa import build_wsa
@@ -33,7 +36,8 @@ from models.wsa import build_wsa
 
 class MSSG(nn.Module):
     def __init__(self, point_encoder: nn.Module, bev_backbone: nn.Module, text_encoder: nn.Module, fusion: nn.Module,
-                 wsa: nn.Module, head: nn.Module, coder: CenterGridCoder, criterion: Optional[nn.Module] = None):
+                 wsa: nn.Module, head: nn.Module, coder: CenterGridCoder, criterion: Optional[nn.Module] = None,
+                 image_branch: Optional[ImageBEVBranch] = None):
         super().__init__()
         self.point_encoder = point_encoder
         self.bev_backbone = bev_backbone
@@ -42,6 +46,7 @@ class MSSG(nn.Module):
         self.wsa = wsa
         self.head = head
         self.coder = coder
+        self.image_branch = image_branch
         self.criterion = criterion
 
     @property
@@ -54,7 +59,9 @@ class MSSG(nn.Module):
             raise KeyError(f"batch needs 'points' and 'commands', got keys {sorted(batch)}")
         if len(points) != len(commands):
             raise ValueError(f"batch has {len(points)} point clouds but {len(commands)} commands")
-        bev_maps = [self.bev_backbone(self.point_encoder(points))]  # an image BEV map is appended here
+        bev_maps = [self.bev_backbone(self.point_encoder(points))]
+        if self.image_branch is not None:
+            bev_maps.append(self.image_branch(batch, bev_maps[0]))
         text = self.text_encoder(commands)
         x = self.wsa(self.fusion(bev_maps, text))
         return self.head(x)
@@ -85,10 +92,18 @@ def build_mssg(model_cfg: dict, tokenizer, bert: Optional[nn.Module] = None,
     point_encoder = build_point_encoder(model_cfg["point_encoder"])
     bev_backbone = build_bev_backbone(model_cfg.get("bev_backbone", {}), point_encoder.out_channels)
     text_encoder = build_text_encoder(model_cfg["text_encoder"], tokenizer, bert)
-    fusion = build_fusion(model_cfg.get("fusion", {}), [bev_backbone.out_channels], text_encoder.out_channels)
-    wsa = build_wsa(model_cfg.get("wsa", {}), fusion.out_channels)
-    head = build_head(model_cfg.get("head", {}), fusion.out_channels)
     voxelizer = point_encoder.voxelizer
     stride = point_encoder.stride * bev_backbone.stride
     coder = CenterGridCoder(voxelizer.point_cloud_range, [v * stride for v in voxelizer.voxel_size[:2]])
-    return MSSG(point_encoder, bev_backbone, text_encoder, fusion, wsa, head, coder, criterion)
+    fusion_cfg = model_cfg.get("fusion", {})
+    bev_channels = [bev_backbone.out_channels]
+    image_branch = None
+    if model_cfg.get("image_encoder") is not None:
+        same_width = fusion_cfg.get("bev_merge", "concat") != "concat"  # add/multiply need the point map's width
+        image_branch = build_image_branch(model_cfg["image_encoder"], model_cfg.get("image_lifting", {}), coder.origin,
+                                          coder.cell_size, bev_backbone.out_channels if same_width else None)
+        bev_channels.append(image_branch.out_channels)
+    fusion = build_fusion(fusion_cfg, bev_channels, text_encoder.out_channels)
+    wsa = build_wsa(model_cfg.get("wsa", {}), fusion.out_channels)
+    head = build_head(model_cfg.get("head", {}), fusion.out_channels)
+    return MSSG(point_encoder, bev_backbone, text_encoder, fusion, wsa, head, coder, criterion, image_branch)

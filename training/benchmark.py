@@ -6,7 +6,8 @@
 Each row runs in its own subprocess (so peak RSS is that model's, not the sum), with 2 threads, on the
 34,688-point LIDAR_TOP sweep in ../shared/data/nuscenes_samples (override with LIDAR_GROUNDING_SAMPLES).
 Timed: what the node does per cloud -- the front-camera filter (when the config has it) and
-`model.predict` for one command -- after warm-up. Weights are random unless --checkpoints is given:
+`model.predict` for one command, with the real CAM_FRONT image and its calibration for configs with an
+image branch (`model.image_encoder`; the JPEG is decoded once, outside the timing) -- after warm-up. Weights are random unless --checkpoints is given:
 latency does not depend on the weights.
 """
 from __future__ import annotations
@@ -40,11 +41,23 @@ def samples_dir() -> Path:
 
 
 def load_real_frame(path: Path) -> dict:
-    """The real sweep (N x 5) and its CAM_FRONT calibration from the mmdet3d info JSON."""
+    """The real sweep (N x 5), its CAM_FRONT calibration from the mmdet3d info JSON and the image path."""
     points = np.fromfile(path / SWEEP, dtype=np.float32).reshape(-1, 5)
     info = json.loads((path / INFO).read_text())["data_list"][0]["images"]["CAM_FRONT"]
     return {"points": points, "lidar2cam": np.asarray(info["lidar2cam"], dtype=np.float64),
-            "intrinsic": np.asarray(info["cam2img"], dtype=np.float64)[:3, :3], "width": 1600, "height": 900}
+            "intrinsic": np.asarray(info["cam2img"], dtype=np.float64)[:3, :3], "width": 1600, "height": 900,
+            "image_path": path / info["img_path"]}
+
+
+def load_real_image(frame: dict) -> dict:
+    """GroundingSample image fields for the real frame: uint8 RGB CAM_FRONT, intrinsics, LiDAR -> camera."""
+    from PIL import Image
+
+    with Image.open(frame["image_path"]) as image:
+        rgb = np.asarray(image.convert("RGB"))
+    if rgb.shape != (frame["height"], frame["width"], 3):
+        raise ValueError(f"{frame['image_path']} is {rgb.shape}, expected {(frame['height'], frame['width'], 3)}")
+    return {"image": rgb, "cam_intrinsic": frame["intrinsic"], "lidar2cam": frame["lidar2cam"]}
 
 
 def time_one(config_name: str, checkpoint: str | None, runs: int, warmup: int, threads: int) -> dict:
@@ -65,13 +78,14 @@ def time_one(config_name: str, checkpoint: str | None, runs: int, warmup: int, t
         config = load_config(config_name)
         model = build_model(config).eval()
     use_filter = bool(config.get("data", {}).get("front_camera_filter", True))
+    image_inputs = load_real_image(frame) if config["model"].get("image_encoder") is not None else {}
 
     def frame_once():
         points = frame["points"]
         if use_filter:
             points = points[front_camera_mask(points, frame["lidar2cam"], frame["intrinsic"],
                                               (frame["width"], frame["height"]))]
-        sample = GroundingSample(command_token="bench", command=COMMAND, points=points)
+        sample = GroundingSample(command_token="bench", command=COMMAND, points=points, **image_inputs)
         return model.predict(collate([sample]))
 
     with torch.inference_mode():
@@ -85,7 +99,8 @@ def time_one(config_name: str, checkpoint: str | None, runs: int, warmup: int, t
     return {"name": Path(config_name).stem if not checkpoint else Path(checkpoint).parent.name,
             "ms_median": float(np.median(times)), "ms_p90": float(np.percentile(times, 90)),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-            "points": int(frame["points"].shape[0]), "front_camera_filter": use_filter, "runs": runs}
+            "points": int(frame["points"].shape[0]), "front_camera_filter": use_filter, "image": bool(image_inputs),
+            "runs": runs}
 
 
 def machine_info(threads: int) -> dict:

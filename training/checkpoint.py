@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import json
+import logging
 import os
 import shutil
 import uuid
@@ -35,6 +36,7 @@ WEIGHTS_FILE = "model.safetensors"
 TEXT_DIR = "text_encoder"
 STATE_JSON = "training_state.json"
 STATE_TENSORS = "training_state.safetensors"
+log = logging.getLogger(__name__)
 
 
 def _build_mssg(model_cfg: dict, tokenizer, bert) -> nn.Module:
@@ -121,7 +123,42 @@ def _build(config: dict, text_folder: Optional[Path], with_weights: bool) -> nn.
     folder = text_folder if text_folder is not None else resolve_text_encoder_path(text_cfg)
     tokenizer, bert = _load_text_parts(text_cfg, folder, with_weights)
     builder = MODEL_BUILDERS[model_cfg.get("type", "mssg")]
-    return builder({k: v for k, v in model_cfg.items() if k != "type"}, tokenizer, bert)
+    model = builder({k: v for k, v in model_cfg.items() if k != "type"}, tokenizer, bert)
+    if with_weights and getattr(model, "image_branch", None) is not None:
+        _init_image_encoder(model.image_branch.encoder, model_cfg["image_encoder"].get("pretrained"))
+    return model
+
+
+def _init_image_encoder(encoder: nn.Module, pretrained) -> None:
+    """``model.image_encoder.pretrained``: copy a local ResNet's weights in, or say loudly that there are none."""
+    if pretrained is None:
+        log.warning("=" * 20 + " model.image_encoder.pretrained is null: the ResNet-%d image encoder starts from "
+                    "RANDOM weights (the paper uses an ImageNet-pretrained ResNet-152; pass a local "
+                    "ResNetModel folder to get one) " + "=" * 20, encoder.depth)
+        return
+    path = Path(pretrained).expanduser()
+    if not path.is_dir():
+        raise FileNotFoundError(f"model.image_encoder.pretrained: {path} does not exist or is not a directory "
+                                "(expected a local transformers ResNetModel / ResNetForImageClassification folder)")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from transformers import ResNetModel
+
+    try:
+        with _quiet_transformers():
+            source = ResNetModel.from_pretrained(str(path), local_files_only=True).state_dict()
+    except (OSError, ValueError) as e:
+        raise ValueError(f"cannot load a ResNetModel from {path}: {e}") from e
+    own = encoder.resnet.state_dict()
+    missing = sorted(k for k in own if k not in source)
+    wrong = sorted(k for k in own if k in source and source[k].shape != own[k].shape)
+    if missing or wrong:
+        raise ValueError(f"model.image_encoder.pretrained: {path} does not fit a ResNet-{encoder.depth} with these "
+                         f"widths (missing {missing[:3]}, wrong shape {wrong[:3]}; width must be 1.0 for "
+                         "pretrained weights)")
+    encoder.resnet.load_state_dict({k: source[k] for k in own})  # later stages of a truncated encoder are unused
+    log.info("image encoder: ResNet-%d weights from %s", encoder.depth, path)
+
+
 
 
 def build_model(config: dict) -> nn.Module:

@@ -1,0 +1,23 @@
+# MSSG + Img (Sec. 3.4) on the embedded dataroot: the CAM_FRONT image through a thin ResNet-18, lifted into
+# the point BEV grid (pseudo-cube) and concatenated with the point BEV map before the language fusion.
+# Colour lives only in the image (~30 % of the simulator's commands carry the `color` tag).
+_base_: mssg_sim.yaml
+name: mssg_img_sim
+data:
+  load_image: true
+model:
+  image_encoder:
+    type: resnet
+    depth: 18
+    width: 0.5          # thinned for 2 CPU cores; 1.0 to load ImageNet weights
+    num_stages: 3       # feature stride 16
+    input_scale: 0.4    # 1600x900 -> 640x360 before the encoder
+    out_channels: 32
+    frozen: false
+    pretrained: null    # a local transformers ResNetModel folder (needs width 1.0); null = random init (warned)
+  image_lifting:
+    heights: [-1.6, -1.0, -0.4, 0.2, 0.8]   # LiDAR frame, m: ~0.2-2.6 m above the road
+    reduce: mean
+    out_channels: 32
+  fusion:
+    bev_merge: concat   # G([P; I]); add | multiply need equal widths (the image map then takes the point map's)

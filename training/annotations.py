@@ -18,20 +18,15 @@ import tempfile
 from pathlib import Path
 
 from training.dataset import Talk2CarDataset, load_nuscenes
-from training.inference import box_record
+from training.inference import annotation_dict
 
 log = logging.getLogger("training.annotations")
 
 
 def build_annotations(dataset: Talk2CarDataset) -> list[dict]:
     """ANN.json records of every (kept) command of a dataset, from its resolved LiDAR-frame boxes."""
-    records = []
-    for command, box, category in zip(dataset.commands, dataset.boxes, dataset.categories):
-        geometry = box_record(command.command_token, box)
-        records.append({"command_token": command.command_token, "command": command.command, "category": category,
-                        "center": geometry["center"], "size": geometry["size"], "yaw": geometry["yaw"],
-                        "tags": list(command.tags)})
-    return records
+    return [annotation_dict(c.command_token, c.command, category, box, c.tags)
+            for c, box, category in zip(dataset.commands, dataset.boxes, dataset.categories)]
 
 
 def write_json_atomic(records, out: Path) -> None:

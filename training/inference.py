@@ -26,16 +26,16 @@ def box_record(token: str, box: Sequence[float], score: float | None = None) -> 
     return record
 
 
+def annotation_dict(token: str, command: str, category: str, box: Sequence[float], tags: Sequence[str]) -> dict:
+    """The ANN.json record (LiDAR frame, our box convention) shared by every writer of annotations."""
+    geometry = box_record(token, box)
+    return {"command_token": token, "command": command, "category": category,
+            **{k: geometry[k] for k in ("center", "size", "yaw")}, "tags": list(tags)}
+
+
 def annotation_record(sample: GroundingSample) -> dict:
-    """The ANN.json record of one sample (LiDAR frame, our box convention)."""
-    record = box_record(sample.command_token, sample.box)
-    return {
-        "command_token": sample.command_token,
-        "command": sample.command,
-        "category": sample.category,
-        **{k: record[k] for k in ("center", "size", "yaw")},
-        "tags": list(sample.tags),
-    }
+    """The ANN.json record of one sample."""
+    return annotation_dict(sample.command_token, sample.command, sample.category, sample.box, sample.tags)
 
 
 def _batches(indices: Sequence[int], batch_size: int) -> Iterable[Sequence[int]]:

@@ -24,10 +24,12 @@ def _conv_bn_relu(c_in: int, c_out: int) -> nn.Sequential:
 
 
 class GroundingHead(nn.Module):
-    def __init__(self, in_channels: int, head_channels: int = 64, sub_head_convs: int = 2):
+    """``num_classes`` heatmap channels: 1 for grounding (the referred object), 10 for the detector."""
+
+    def __init__(self, in_channels: int, head_channels: int = 64, sub_head_convs: int = 2, num_classes: int = 1):
         super().__init__()
         self.shared = _conv_bn_relu(in_channels, head_channels)
-        outputs = {"heatmap": 1, **REGRESSION_CHANNELS}
+        outputs = {"heatmap": int(num_classes), **REGRESSION_CHANNELS}
         self.sub_heads = nn.ModuleDict()
         for name, channels in outputs.items():
             layers = [_conv_bn_relu(head_channels, head_channels) for _ in range(int(sub_head_convs) - 1)]
@@ -76,22 +78,25 @@ class CenterGridCoder:
 
     @staticmethod
     def gather(maps: dict[str, torch.Tensor], index: torch.Tensor) -> dict[str, torch.Tensor]:
-        """The regression outputs at one flat location per sample: name -> (B, channels)."""
+        """The regression outputs at flat locations: index (B,) -> name -> (B, channels); index (B, K)
+        (several locations per sample, e.g. a detector's top K) -> name -> (B, K, channels)."""
         out = {}
+        many = index.ndim == 2
         for name in REGRESSION_CHANNELS:
             flat = maps[name].flatten(2)  # (B, C, H*W)
-            out[name] = flat.gather(2, index.view(-1, 1, 1).expand(-1, flat.shape[1], 1)).squeeze(2)
+            picked = flat.gather(2, index.view(len(index), 1, -1).expand(-1, flat.shape[1], -1))  # (B, C, K)
+            out[name] = picked.transpose(1, 2) if many else picked.squeeze(2)
         return out
 
     def decode(self, maps: dict[str, torch.Tensor], index: torch.Tensor) -> torch.Tensor:
-        """Head outputs + one flat location per sample -> (B, 7) boxes in the LiDAR frame."""
+        """Head outputs + flat locations (B,) or (B, K) -> (B, 7) or (B, K, 7) boxes in the LiDAR frame."""
         w = maps["heatmap"].shape[-1]
         values = self.gather(maps, index)
-        cells = torch.stack([index % w, torch.div(index, w, rounding_mode="floor")], dim=1).to(values["offset"])
+        cells = torch.stack([index % w, torch.div(index, w, rounding_mode="floor")], dim=-1).to(values["offset"])
         xy = (cells + values["offset"]) * values["offset"].new_tensor(self.cell_size) + \
             values["offset"].new_tensor(self.origin)
-        yaw = normalize_angle(torch.atan2(values["rot"][:, 0], values["rot"][:, 1]))
-        return torch.cat([xy, values["z"], torch.exp(values["size"]), yaw.unsqueeze(1)], dim=1)
+        yaw = normalize_angle(torch.atan2(values["rot"][..., 0], values["rot"][..., 1]))
+        return torch.cat([xy, values["z"], torch.exp(values["size"]), yaw.unsqueeze(-1)], dim=-1)
 
 
 def build_head(cfg: dict, in_channels: int) -> GroundingHead:

@@ -10,7 +10,8 @@ from training.config import CONFIG_DIR, load_config
 from training.sample import GroundingSample, collate
 
 CONFIGS = sorted(p.name for p in CONFIG_DIR.glob("*.yaml") if not p.name.endswith("_base.yaml"))
-HEAVY = {"mssg_talk2car.yaml", "mssg_img_talk2car.yaml"}  # 180 x 180 x 512 BEV: built here, run on GPU machines only
+# 180 x 180 x 512 BEV: built here, run on GPU machines only
+HEAVY = {"mssg_talk2car.yaml", "mssg_img_talk2car.yaml", "mssg_pre_talk2car.yaml"}
 
 
 def test_there_are_configs():

@@ -2,13 +2,15 @@
 
     python -m training.benchmark --json bench.json
     python -m training.benchmark --configs mssg_lite_talk2car.yaml mssg_talk2car.yaml --runs 30 --json bench.json
+    python -m training.benchmark --configs mssg_sim.yaml gbd_gru_sim.yaml --json bench.json   # + ratios.mssg_over_gbd
 
 Each row runs in its own subprocess (so peak RSS is that model's, not the sum), with 2 threads, on the
 34,688-point LIDAR_TOP sweep in ../shared/data/nuscenes_samples (override with LIDAR_GROUNDING_SAMPLES).
 Timed: what the node does per cloud -- the front-camera filter (when the config has it) and
 `model.predict` for one command, with the real CAM_FRONT image and its calibration for configs with an
 image branch (`model.image_encoder`; the JPEG is decoded once, outside the timing) -- after warm-up. Weights are random unless --checkpoints is given:
-latency does not depend on the weights.
+latency does not depend on the weights. GBD rows time detector + RoI pooling + matching end to end;
+``ratios.mssg_over_gbd`` = MSSG / GBD latency of the first MSSG and GBD rows with the same point encoder.
 """
 from __future__ import annotations
 
@@ -78,6 +80,8 @@ def time_one(config_name: str, checkpoint: str | None, runs: int, warmup: int, t
         config = load_config(config_name)
         model = build_model(config).eval()
     use_filter = bool(config.get("data", {}).get("front_camera_filter", True))
+    model_cfg = config.get("model", {})
+    point_encoder = (model_cfg.get("detector") or model_cfg).get("point_encoder")  # GBD: its detector's
     image_inputs = load_real_image(frame) if config["model"].get("image_encoder") is not None else {}
 
     def frame_once():
@@ -100,7 +104,7 @@ def time_one(config_name: str, checkpoint: str | None, runs: int, warmup: int, t
             "ms_median": float(np.median(times)), "ms_p90": float(np.percentile(times, 90)),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "points": int(frame["points"].shape[0]), "front_camera_filter": use_filter, "image": bool(image_inputs),
-            "runs": runs}
+            "runs": runs, "model_type": model_cfg.get("type", "mssg"), "point_encoder": point_encoder}
 
 
 def machine_info(threads: int) -> dict:
@@ -152,6 +156,11 @@ def main(argv=None) -> int:
     for i, a in enumerate(names):
         for b in names[i + 1:]:
             ratios[f"{a}_over_{b}"] = by_name[a] / by_name[b]
+    # the paper's claim (single shot is cheaper than detect-then-match): first MSSG / GBD pair on one point encoder
+    pair = next(((m, g) for m in rows for g in rows if m.get("model_type") == "mssg" and g.get("model_type") == "gbd"
+                 and m.get("point_encoder") == g.get("point_encoder")), None)
+    if pair:
+        ratios["mssg_over_gbd"] = pair[0]["ms_median"] / pair[1]["ms_median"]
     result = {"machine": machine_info(args.threads), "rows": rows, "ratios": ratios}
     print(format_table(rows))
     for k, v in ratios.items():

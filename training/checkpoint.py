@@ -28,8 +28,10 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from models.detector import build_detector
+from models.gbd import build_gbd
 from models.mssg import build_mssg
-from training.losses import build_loss
+from training.losses import build_detection_loss, build_gbd_loss, build_loss
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -43,8 +45,19 @@ def _build_mssg(model_cfg: dict, tokenizer, bert) -> nn.Module:
     return build_mssg(model_cfg, tokenizer, bert, criterion=build_loss(model_cfg.get("loss")))
 
 
+def _build_detector(model_cfg: dict, tokenizer, bert) -> nn.Module:
+    return build_detector(model_cfg, criterion=build_detection_loss(model_cfg.get("loss")))
+
+
+def _build_gbd(model_cfg: dict, tokenizer, bert) -> nn.Module:
+    return build_gbd(model_cfg, tokenizer, bert, criterion=build_gbd_loss(model_cfg.get("loss")))
+
+
 # model.type -> builder(model section without 'type', tokenizer, BertModel or None)
-MODEL_BUILDERS: dict[str, Callable[[dict, Any, Optional[nn.Module]], nn.Module]] = {"mssg": _build_mssg}
+MODEL_BUILDERS: dict[str, Callable[[dict, Any, Optional[nn.Module]], nn.Module]] = {
+    "mssg": _build_mssg, "detector": _build_detector, "gbd": _build_gbd}
+# model types without language: no text_encoder section, no tokenizer files in the checkpoint
+TEXTLESS_MODELS = frozenset({"detector"})
 
 
 def default_text_encoder_path() -> Path:
@@ -112,16 +125,18 @@ def _model_section(config: dict) -> dict:
     kind = model_cfg.get("type", "mssg")
     if kind not in MODEL_BUILDERS:
         raise ValueError(f"model.type must be one of {sorted(MODEL_BUILDERS)}, got {kind!r}")
-    if not isinstance(model_cfg.get("text_encoder"), dict):
+    if kind not in TEXTLESS_MODELS and not isinstance(model_cfg.get("text_encoder"), dict):
         raise ValueError("model.text_encoder is required (type: bert or gru)")
     return model_cfg
 
 
 def _build(config: dict, text_folder: Optional[Path], with_weights: bool) -> nn.Module:
     model_cfg = _model_section(config)
-    text_cfg = model_cfg["text_encoder"]
-    folder = text_folder if text_folder is not None else resolve_text_encoder_path(text_cfg)
-    tokenizer, bert = _load_text_parts(text_cfg, folder, with_weights)
+    text_cfg = model_cfg.get("text_encoder")
+    tokenizer, bert = None, None
+    if text_cfg is not None:
+        folder = text_folder if text_folder is not None else resolve_text_encoder_path(text_cfg)
+        tokenizer, bert = _load_text_parts(text_cfg, folder, with_weights)
     builder = MODEL_BUILDERS[model_cfg.get("type", "mssg")]
     model = builder({k: v for k, v in model_cfg.items() if k != "type"}, tokenizer, bert)
     if with_weights and getattr(model, "image_branch", None) is not None:
@@ -196,13 +211,16 @@ def _atomic_directory(out_dir: Path, write: Callable[[Path], None]) -> Path:
 def _write_checkpoint(folder: Path, model: nn.Module, config: dict) -> None:
     _model_section(config)
     config = copy.deepcopy(config)
-    text_cfg = config["model"]["text_encoder"]
-    if text_cfg.get("pretrained") is None or Path(text_cfg["pretrained"]).expanduser().is_dir():
+    text_cfg = config["model"].get("text_encoder")
+    if text_cfg is not None and (text_cfg.get("pretrained") is None
+                                 or Path(text_cfg["pretrained"]).expanduser().is_dir()):
         config.setdefault("provenance", {})["text_encoder_source"] = str(resolve_text_encoder_path(text_cfg))
     (folder / CONFIG_FILE).write_text(json.dumps(config, indent=2), encoding="utf-8")
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     save_file(tensors, str(folder / WEIGHTS_FILE), metadata={"format": "pt"})
-    text_encoder = model.text_encoder
+    text_encoder = getattr(model, "text_encoder", None)
+    if text_encoder is None:
+        return
     text_encoder.tokenizer.save_pretrained(str(folder / TEXT_DIR))
     if hasattr(text_encoder, "bert"):
         text_encoder.bert.config.save_pretrained(str(folder / TEXT_DIR))
@@ -261,7 +279,9 @@ def load_model(model_dir, device="cpu") -> nn.Module:
     model_dir = _check_dir(model_dir)
     config = _read_json(model_dir / CONFIG_FILE)
     text_folder = model_dir / TEXT_DIR
-    if not text_folder.is_dir():
+    if isinstance(config.get("model"), dict) and config["model"].get("type") in TEXTLESS_MODELS:
+        text_folder = None
+    elif not text_folder.is_dir():
         raise FileNotFoundError(f"{text_folder} is missing (the checkpoint's tokenizer files)")
     model = _build(config, text_folder, with_weights=False)
     _load_weights(model, model_dir / WEIGHTS_FILE)

@@ -11,6 +11,8 @@ The nuScenes tables are loaded once and shared by both splits: on v1.0-trainval 
       load_image: false
       n_sweeps: 0
       augment: {scale_range: [0.95, 1.05], translate_std: [0.5, 0.5, 0.2]}   # train only; null disables
+      all_boxes: false              # detector: every annotated object of the keyframe (sample.all_boxes)
+      unique_keyframes: false       # detector: one command per keyframe (train split only)
 """
 from __future__ import annotations
 
@@ -53,7 +55,9 @@ def build_dataset(config: dict, split: str, nusc=None, commands: str | Path | No
         front_camera_filter=bool(data_cfg.get("front_camera_filter", True)),
         load_image=bool(data_cfg.get("load_image", False)), n_sweeps=int(data_cfg.get("n_sweeps", 0)),
         augment=GlobalScaleTranslate(**aug_cfg) if aug_cfg else None,
-        seed=int(config.get("train", {}).get("seed", 0)) if aug_cfg else None)
+        seed=int(config.get("train", {}).get("seed", 0)) if aug_cfg else None,
+        with_all_boxes=bool(data_cfg.get("all_boxes", False)),
+        unique_keyframes=bool(data_cfg.get("unique_keyframes", False)) and split == "train")
 
 
 def build_datasets(config: dict, dataroot=None, version=None) -> tuple[Talk2CarDataset, Talk2CarDataset]:

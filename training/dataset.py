@@ -211,6 +211,8 @@ class _Keyframe:
     cam_intrinsic: np.ndarray
     lidar2cam: np.ndarray
     sweeps: tuple[_Sweep, ...]
+    all_boxes: Optional[np.ndarray] = None   # (M, 7) every annotated object (with_all_boxes)
+    all_labels: Optional[np.ndarray] = None  # (M,) SUPER_CLASSES indices
 
 
 class Talk2CarDataset(torch.utils.data.Dataset):
@@ -222,12 +224,19 @@ class Talk2CarDataset(torch.utils.data.Dataset):
     does (a scene's first frames simply have fewer). ``augment(sample, rng)`` runs in
     ``__getitem__``; with ``seed`` the rng depends only on (seed, epoch, index) — see
     :meth:`set_epoch` — otherwise it is freshly seeded from the OS on each call.
+
+    For the detector: ``with_all_boxes`` fills ``sample.all_boxes`` / ``all_labels`` with every
+    sample_annotation of the keyframe that maps to a super class and has LiDAR points, in the LiDAR
+    frame (with the front-camera filter, only those whose centre projects into CAM_FRONT: the others
+    lost their points); ``unique_keyframes`` keeps one command (the first) per keyframe, so an epoch
+    visits each annotated keyframe once instead of once per command.
     """
 
     def __init__(self, dataroot: str | Path, commands: str | Path | Sequence[Talk2CarCommand],
                  version: Optional[str] = None, nusc: Optional[NuScenes] = None,
                  front_camera_filter: bool = True, load_image: bool = False, n_sweeps: int = 0,
-                 augment: Optional[Augment] = None, seed: Optional[int] = None):
+                 augment: Optional[Augment] = None, seed: Optional[int] = None, with_all_boxes: bool = False,
+                 unique_keyframes: bool = False):
         if not isinstance(n_sweeps, int) or n_sweeps < 0:
             raise ValueError(f"n_sweeps must be a non-negative int, got {n_sweeps!r}")
         if augment is not None and not callable(augment):
@@ -238,6 +247,11 @@ class Talk2CarDataset(torch.utils.data.Dataset):
         source = commands if isinstance(commands, (str, Path)) else "<list>"
         all_commands = load_commands(commands) if isinstance(commands, (str, Path)) else list(commands)
         self.commands, dropped = split_by_super_class(all_commands)
+        if unique_keyframes:
+            first: dict[str, Talk2CarCommand] = {}
+            for c in self.commands:
+                first.setdefault(self.nusc.get("sample_data", c.cam_token)["sample_token"], c)
+            self.commands = list(first.values())
         self.dropped = len(dropped)
         self.dropped_commands = dropped
         log.info("%s: kept %d of %d commands; dropped %d whose object maps to no detection class (%s)",
@@ -246,6 +260,7 @@ class Talk2CarDataset(torch.utils.data.Dataset):
         self.front_camera_filter = front_camera_filter
         self.load_image = load_image
         self.n_sweeps = n_sweeps
+        self.with_all_boxes = bool(with_all_boxes)
         self.augment = augment
         self.seed = seed
         self.epoch = 0
@@ -287,12 +302,27 @@ class Talk2CarDataset(torch.utils.data.Dataset):
             sweeps.append(_Sweep(sd["token"], self.dataroot / sd["filename"],
                                  lidar_from_global @ _global_from_sensor(nusc, sd),
                                  1e-6 * (lidar_sd["timestamp"] - sd["timestamp"])))
+        all_boxes, all_labels = self._keyframe_objects(lidar_sd) if self.with_all_boxes else (None, None)
         return _Keyframe(
             sample_token=lidar_sd["sample_token"], lidar_token=lidar_sd["token"], cam_token=cam_sd["token"],
             timestamp=int(lidar_sd["timestamp"]), lidar_path=self.dataroot / lidar_sd["filename"],
             image_path=image_path, image_size=(int(width), int(height)), cam_intrinsic=intrinsic,
             lidar2cam=_sensor_from_global(nusc, cam_sd) @ _global_from_sensor(nusc, lidar_sd),
-            sweeps=tuple(sweeps))
+            sweeps=tuple(sweeps), all_boxes=all_boxes, all_labels=all_labels)
+
+    def _keyframe_objects(self, lidar_sd: dict) -> tuple[np.ndarray, np.ndarray]:
+        """Every annotation of the sample with a super class and >= 1 LiDAR point, LiDAR frame."""
+        from training.classes import class_index, to_super_class
+
+        boxes, labels = [], []
+        for token in self.nusc.get("sample", lidar_sd["sample_token"])["anns"]:
+            ann = self.nusc.get("sample_annotation", token)
+            super_class = to_super_class(ann["category_name"])
+            if super_class is None or ann.get("num_lidar_pts", 1) == 0:
+                continue
+            boxes.append(annotation_box_in_lidar(self.nusc, token, lidar_sd))
+            labels.append(class_index(super_class))
+        return np.array(boxes, dtype=np.float32).reshape(-1, 7), np.array(labels, dtype=np.int64)
 
     def __len__(self) -> int:
         return len(self.commands)
@@ -355,10 +385,19 @@ class Talk2CarDataset(torch.utils.data.Dataset):
             box=self.boxes[index].astype(np.float32), category=self.categories[index], tags=list(command.tags),
             sample_token=key.sample_token, lidar_token=key.lidar_token, cam_token=key.cam_token,
             timestamp=key.timestamp, image=image, cam_intrinsic=key.cam_intrinsic.copy(),
-            lidar2cam=key.lidar2cam.copy(), aug=np.eye(4))
+            lidar2cam=key.lidar2cam.copy(), aug=np.eye(4), **self._objects(key))
         if self.augment is not None:
             sample = self.augment(sample, self._rng(index))
         return sample
+
+
+    def _objects(self, key: _Keyframe) -> dict:
+        if key.all_boxes is None:
+            return {}
+        keep = np.ones(len(key.all_boxes), dtype=bool)
+        if self.front_camera_filter:
+            keep = front_camera_mask(key.all_boxes[:, :3], key.lidar2cam, key.cam_intrinsic, key.image_size)
+        return {"all_boxes": key.all_boxes[keep].copy(), "all_labels": key.all_labels[keep].copy()}
 
 
 class GlobalScaleTranslate:
@@ -408,10 +447,15 @@ class GlobalScaleTranslate:
         matrix, scale = self.sample_matrix(rng)
         points = sample.points.copy()
         points[:, :3] = (points[:, :3].astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]).astype(np.float32)
-        box = sample.box
-        if box is not None:
-            box = box.astype(np.float64)
-            heading = matrix[:3, :3] @ np.array([np.cos(box[6]), np.sin(box[6]), 0.0])
-            box = np.concatenate([matrix[:3, :3] @ box[:3] + matrix[:3, 3], box[3:6] * scale,
-                                  [np.arctan2(heading[1], heading[0])]])
-        return replace(sample, points=points, box=box, aug=matrix @ sample.aug)
+        box = None if sample.box is None else _move_boxes(sample.box[None], matrix, scale)[0]
+        all_boxes = None if sample.all_boxes is None else _move_boxes(sample.all_boxes, matrix, scale).astype(
+            np.float32)
+        return replace(sample, points=points, box=box, aug=matrix @ sample.aug, all_boxes=all_boxes)
+
+
+def _move_boxes(boxes: np.ndarray, matrix: np.ndarray, scale: float) -> np.ndarray:
+    """(M, 7) boxes under a rigid + uniform-scale 4x4: centre moved, size scaled, yaw turned."""
+    boxes = boxes.astype(np.float64).reshape(-1, 7)
+    heading = np.stack([np.cos(boxes[:, 6]), np.sin(boxes[:, 6]), np.zeros(len(boxes))], axis=1) @ matrix[:3, :3].T
+    return np.concatenate([boxes[:, :3] @ matrix[:3, :3].T + matrix[:3, 3], boxes[:, 3:6] * scale,
+                           np.arctan2(heading[:, 1], heading[:, 0])[:, None]], axis=1)

@@ -12,15 +12,21 @@
 
 Keys (``model.loss``): ``gamma`` (0.4), ``reg_weight`` (0.25), ``code_weights`` (optional per-part
 weights, e.g. {offset: 1, z: 1, size: 1, rot: 1}).
+
+Also here: the CenterPoint detector's loss (:class:`DetectionLoss`: Gaussian heatmap targets, focal
+loss, L1 at every object's centre) and the GBD matching loss (:class:`GBDLoss`).
 """
 from __future__ import annotations
 
 from typing import Optional
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
+from models.boxes import bev_iou_paired
 from models.heads import REGRESSION_CHANNELS, CenterGridCoder
+from training.classes import iou_threshold
 
 
 def sample_location_mask(num_locations: int, target_index: torch.Tensor, gamma: float,
@@ -90,3 +96,161 @@ def build_loss(cfg: Optional[dict]) -> GroundingLoss:
         return GroundingLoss(**(cfg or {}))
     except TypeError as e:
         raise ValueError(f"model.loss: {e}") from None
+
+
+# ------------------------------------------------------------------------------ detector (CenterPoint)
+
+
+def gaussian_radius(length: torch.Tensor, width: torch.Tensor, min_overlap: float = 0.1) -> torch.Tensor:
+    """CenterNet's radius (in cells) within which a shifted box keeps IoU >= min_overlap; the smallest
+    root of its three corner cases, vectorised over boxes (CenterPoint uses min_overlap 0.1)."""
+    a1, b1 = 1.0, length + width
+    c1 = width * length * (1 - min_overlap) / (1 + min_overlap)
+    r1 = (b1 + torch.sqrt((b1 ** 2 - 4 * a1 * c1).clamp(min=0))) / 2
+    a2, b2 = 4.0, 2 * (length + width)
+    c2 = (1 - min_overlap) * width * length
+    r2 = (b2 + torch.sqrt((b2 ** 2 - 4 * a2 * c2).clamp(min=0))) / 2
+    a3, b3 = 4 * min_overlap, -2 * min_overlap * (length + width)
+    c3 = (min_overlap - 1) * width * length
+    r3 = (b3 + torch.sqrt((b3 ** 2 - 4 * a3 * c3).clamp(min=0))) / 2
+    return torch.minimum(torch.minimum(r1, r2), r3)
+
+
+def heatmap_targets(boxes: torch.Tensor, labels: torch.Tensor, batch_index: torch.Tensor, batch_size: int,
+                    num_classes: int, grid_shape, coder: CenterGridCoder, min_overlap: float = 0.1,
+                    min_radius: int = 2) -> tuple[torch.Tensor, dict]:
+    """CenterPoint's class heatmaps: a Gaussian (sigma = (2r + 1) / 6, truncated to the (2r + 1)^2
+    window) at each object's centre cell, max over objects of a class: (B, num_classes, H, W), value 1
+    exactly at the centre cells. Also returns ``coder.encode`` of the boxes (``valid``: centre in grid)."""
+    h, w = grid_shape
+    enc = coder.encode(boxes, grid_shape)
+    target = boxes.new_zeros(batch_size * num_classes, h * w, dtype=torch.float32)
+    valid = enc["valid"]
+    if valid.any():
+        index = enc["index"][valid]
+        col, row = index % w, torch.div(index, w, rounding_mode="floor")
+        size_cells = boxes[valid, 3:5].float() / boxes.new_tensor(coder.cell_size, dtype=torch.float32)
+        radius = torch.floor(gaussian_radius(size_cells[:, 1], size_cells[:, 0], min_overlap)).clamp(min=min_radius)
+        sigma = (2 * radius + 1) / 6
+        dx = torch.arange(w, device=boxes.device)[None, :] - col[:, None]            # (N, W)
+        dy = torch.arange(h, device=boxes.device)[None, :] - row[:, None]            # (N, H)
+        inside = (dy.abs()[:, :, None] <= radius[:, None, None]) & (dx.abs()[:, None, :] <= radius[:, None, None])
+        g = torch.exp(-(dx[:, None, :] ** 2 + dy[:, :, None] ** 2).float() / (2 * sigma[:, None, None] ** 2))
+        g = torch.where(inside, g, 0.0).view(len(index), h * w)
+        channel = batch_index[valid] * num_classes + labels[valid]
+        target.scatter_reduce_(0, channel[:, None].expand(-1, h * w), g, reduce="amax", include_self=True)
+    return target.view(batch_size, num_classes, h, w), enc
+
+
+def centernet_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0,
+                         beta: float = 4.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """CenterNet's penalty-reduced focal loss, summed and divided by the number of centre cells
+    (target == 1): returns (loss, num_pos)."""
+    pred = torch.sigmoid(logits.float()).clamp(1e-4, 1 - 1e-4)
+    pos = target.eq(1.0)
+    pos_loss = (torch.log(pred) * (1 - pred) ** alpha)[pos].sum()
+    neg_loss = (torch.log(1 - pred) * pred ** alpha * (1 - target) ** beta)[~pos].sum()
+    num_pos = pos.sum()
+    return -(pos_loss + neg_loss) / num_pos.clamp(min=1), num_pos
+
+
+class DetectionLoss(nn.Module):
+    """CenterPoint's detector loss on all objects of each sample.
+
+    ``L = focal(heatmap) + reg_weight * L1``, L1 at each object's centre cell summed over the 8
+    regression values (per-part ``code_weights``) and averaged over objects. Objects whose centre is
+    outside the BEV grid are skipped and counted (``num_outside``); a sample without objects adds
+    negatives only. Keys (``model.loss``): ``reg_weight`` (0.25), ``code_weights``, ``min_overlap``
+    (0.1) and ``min_radius`` (2 cells) of the Gaussian targets.
+    """
+
+    def __init__(self, reg_weight: float = 0.25, code_weights: Optional[dict] = None, min_overlap: float = 0.1,
+                 min_radius: int = 2):
+        super().__init__()
+        unknown = set(code_weights or {}) - set(REGRESSION_CHANNELS)
+        if unknown:
+            raise ValueError(f"model.loss.code_weights: unknown parts {sorted(unknown)}; "
+                             f"known: {list(REGRESSION_CHANNELS)}")
+        self.reg_weight = float(reg_weight)
+        self.code_weights = {name: float((code_weights or {}).get(name, 1.0)) for name in REGRESSION_CHANNELS}
+        self.min_overlap = float(min_overlap)
+        self.min_radius = int(min_radius)
+
+    def forward(self, outputs: dict[str, torch.Tensor], boxes: list[torch.Tensor], labels: list[torch.Tensor],
+                coder: CenterGridCoder) -> dict[str, torch.Tensor]:
+        heatmap = outputs["heatmap"]
+        b, num_classes, h, w = heatmap.shape
+        if len(boxes) != b or len(labels) != b:
+            raise ValueError(f"detection loss: {b} samples but {len(boxes)} box lists and {len(labels)} label lists")
+        device = heatmap.device
+        flat_boxes = torch.cat([bx.to(device).float().reshape(-1, 7) for bx in boxes])
+        flat_labels = torch.cat([lb.to(device).long().reshape(-1) for lb in labels])
+        if len(flat_labels) and (flat_labels.min() < 0 or flat_labels.max() >= num_classes):
+            raise ValueError(f"detection loss: labels must be in [0, {num_classes}), got {flat_labels.unique().tolist()}")
+        batch_index = torch.cat([torch.full((len(bx),), i, dtype=torch.long, device=device)
+                                 for i, bx in enumerate(boxes)])
+        target, enc = heatmap_targets(flat_boxes, flat_labels, batch_index, b, num_classes, (h, w), coder,
+                                      self.min_overlap, self.min_radius)
+        loss_heatmap, _ = centernet_focal_loss(heatmap, target)
+        valid = enc["valid"]
+        num_objects = int(valid.sum())
+        parts = {}
+        for name in REGRESSION_CHANNELS:
+            if num_objects == 0:
+                parts[name] = outputs[name].sum() * 0.0
+                continue
+            flat = outputs[name].flatten(2)  # (B, C, H*W)
+            predicted = flat[batch_index[valid], :, enc["index"][valid]]  # (N, C)
+            parts[name] = (predicted.float() - enc[name][valid]).abs().sum(dim=1).mean()
+        loss_reg = sum(self.code_weights[name] * parts[name] for name in REGRESSION_CHANNELS)
+        return {"loss": loss_heatmap + self.reg_weight * loss_reg, "loss_heatmap": loss_heatmap.detach(),
+                "loss_reg": loss_reg.detach(), **{f"loss_{k}": v.detach() for k, v in parts.items()},
+                "num_objects": torch.tensor(float(num_objects), device=device),
+                "num_outside": torch.tensor(float(len(valid) - num_objects), device=device)}
+
+
+def build_detection_loss(cfg: Optional[dict]) -> DetectionLoss:
+    try:
+        return DetectionLoss(**(cfg or {}))
+    except TypeError as e:
+        raise ValueError(f"model.loss: {e}") from None
+
+
+# ------------------------------------------------------------------------------ grounding by detection
+
+
+class GBDLoss(nn.Module):
+    """GBD matching loss (MSSG paper Sec. 3.2): softmax cross-entropy over the K proposals.
+
+    The positive is the proposal of highest BEV IoU with the GT box. A sample whose proposals all
+    have BEV IoU <= the class's Type A threshold (Table 1) has no correct proposal to learn from: it is
+    skipped and counted (``num_skipped``). Also reports ``mean_best_iou`` (of all samples), a
+    measure of the frozen detector's recall on the batch.
+    """
+
+    def forward(self, outputs: dict[str, torch.Tensor], gt_boxes: torch.Tensor,
+                categories: list[str]) -> dict[str, torch.Tensor]:
+        logits, proposals, valid = outputs["logits"], outputs["proposals"], outputs["valid"]
+        b, k = logits.shape
+        if gt_boxes.shape != (b, 7) or len(categories) != b:
+            raise ValueError(f"GBD loss: {b} samples but gt_boxes {tuple(gt_boxes.shape)} and {len(categories)} "
+                             "categories")
+        iou = bev_iou_paired(proposals.reshape(-1, 7).float(), gt_boxes.float().repeat_interleave(k, dim=0))
+        iou = torch.where(valid, iou.view(b, k), -1.0)
+        best_iou, positive = iou.max(dim=1)
+        threshold = best_iou.new_tensor([iou_threshold(c, "A") for c in categories])
+        keep = best_iou > threshold
+        result = {"num_skipped": (~keep).sum().float(), "mean_best_iou": best_iou.clamp(min=0).mean().detach()}
+        if not keep.any():
+            zero = logits.masked_fill(~valid, 0.0).sum() * 0.0  # keeps backward() working
+            result.update(loss=zero, loss_match=zero.detach())
+            return result
+        loss = F.cross_entropy(logits[keep].float(), positive[keep])
+        result.update(loss=loss, loss_match=loss.detach())
+        return result
+
+
+def build_gbd_loss(cfg: Optional[dict]) -> GBDLoss:
+    if cfg:
+        raise ValueError(f"model.loss: the GBD loss has no options, got {sorted(cfg)}")
+    return GBDLoss()

@@ -29,6 +29,8 @@ class GroundingSample:
     cam_intrinsic: Optional[np.ndarray] = None      # (3, 3)
     lidar2cam: Optional[np.ndarray] = None          # (4, 4), LiDAR -> CAM_FRONT at their own timestamps
     aug: np.ndarray = field(default_factory=lambda: np.eye(4))  # (4, 4) augmentation applied to points/box
+    all_boxes: Optional[np.ndarray] = None          # float32 (M, 7): every annotated object (detector training)
+    all_labels: Optional[np.ndarray] = None         # int64 (M,): their SUPER_CLASSES indices
 
     def __post_init__(self):
         where = f"GroundingSample {self.command_token!r}"
@@ -55,12 +57,24 @@ class GroundingSample:
                     raise ValueError(f"{where}: {name} must be {shape}, got {value.shape}")
                 setattr(self, name, value)
         self.tags = list(self.tags)
+        if (self.all_boxes is None) != (self.all_labels is None):
+            raise ValueError(f"{where}: all_boxes and all_labels must be given together")
+        if self.all_boxes is not None:
+            self.all_boxes = np.asarray(self.all_boxes, dtype=np.float32)
+            if self.all_boxes.size == 0:
+                self.all_boxes = self.all_boxes.reshape(0, 7)
+            self.all_labels = np.asarray(self.all_labels, dtype=np.int64).reshape(-1)
+            if self.all_boxes.ndim != 2 or self.all_boxes.shape[1] != 7 or len(self.all_labels) != len(self.all_boxes):
+                raise ValueError(f"{where}: all_boxes must be (M, 7) and all_labels (M,), got "
+                                 f"{self.all_boxes.shape} and {self.all_labels.shape}")
 
 
 def collate(samples: Sequence[GroundingSample], device=None) -> dict:
     """Batch samples for the model: ragged point lists, stacked boxes and (when present) images.
 
-    ``gt_boxes`` appears only when every sample has a box; the image keys only when every sample
+    ``gt_boxes`` appears only when every sample has a box, ``categories`` (list[str]) when every
+    sample has one, ``all_boxes`` / ``all_labels`` (lists of (M_i, 7) float32 / (M_i,) int64
+    tensors, for the detector) when every sample has them; the image keys only when every sample
     has an image (mixing samples with and without images is an error, the fusion needs all or none).
     """
     if len(samples) == 0:
@@ -71,6 +85,11 @@ def collate(samples: Sequence[GroundingSample], device=None) -> dict:
     }
     if all(s.box is not None for s in samples):
         batch["gt_boxes"] = torch.from_numpy(np.stack([s.box for s in samples]).astype(np.float32)).to(device)
+    if all(s.category is not None for s in samples):
+        batch["categories"] = [s.category for s in samples]
+    if all(s.all_boxes is not None for s in samples):
+        batch["all_boxes"] = [torch.from_numpy(s.all_boxes).to(device) for s in samples]
+        batch["all_labels"] = [torch.from_numpy(s.all_labels).to(device) for s in samples]
     with_image = [s.image is not None for s in samples]
     if any(with_image):
         if not all(with_image):

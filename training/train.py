@@ -114,6 +114,8 @@ def init_from(model: torch.nn.Module, model_dir: Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"--init-from: {path} does not exist (expected a checkpoint directory)")
     source = load_file(str(path))
+    if hasattr(model, "load_pretrained"):  # models that map names themselves (GBD: detector.* <- a detector)
+        return model.load_pretrained(source)
     own = model.state_dict()
     matched = {k: v for k, v in source.items() if k in own and own[k].shape == v.shape}
     own.update(matched)

@@ -1,0 +1,69 @@
+"""training.compare: Table 2 rows from run folders (names from configs, last eval record, benchmark ms)."""
+from __future__ import annotations
+
+import json
+
+from training.compare import main, method_name
+from training.metrics import evaluate_predictions
+
+
+def _eval_record(step: int, shift: float) -> dict:
+    """A real evaluate_predictions result: two cars, one prediction shifted by ``shift`` metres."""
+    anns = [{"command_token": t, "category": "car", "center": [0.0, 10.0 * i, 0.0], "size": [2.0, 4.0, 1.5],
+             "yaw": 0.0} for i, t in enumerate(("a", "b"))]
+    preds = [dict(anns[0]), {**anns[1], "center": [shift, 10.0, 0.0]}]
+    return {"type": "eval", "step": step, "split": "val", **evaluate_predictions(preds, anns)}
+
+
+def _run(tmp_path, folder, config, records=(), eval_json=None):
+    run = tmp_path / folder
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(config))
+    lines = [json.dumps({"type": "train", "step": 1, "loss": 1.0})] + [json.dumps(r) for r in records]
+    (run / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+    if eval_json is not None:
+        (run / "eval.json").write_text(json.dumps(eval_json))
+    return run
+
+
+def test_method_names_follow_the_config():
+    assert method_name({"model": {"type": "gbd", "text_encoder": {"type": "gru"}}}) == "GBD-GRU"
+    assert method_name({"model": {"type": "gbd", "text_encoder": {"type": "bert"}}}) == "GBD-BERT"
+    assert method_name({"model": {"type": "mssg"}}) == "MSSG"
+    assert method_name({"model": {}, "provenance": {"init_from": "det/model"}}) == "MSSG+Pre"
+    assert method_name({"model": {}, "provenance": {"init_from": "d"}, "data": {"load_image": True}}) == "MSSG+Pre+Img"
+    assert method_name({"model": {"type": "detector"}}) is None
+
+
+def test_table_rows_in_paper_order_with_last_eval_and_benchmark(tmp_path, capsys):
+    runs = [
+        _run(tmp_path, "pre", {"name": "mssg_pre_sim", "model": {"type": "mssg"}, "provenance": {"init_from": "x"}},
+             [_eval_record(5, 3.0), _eval_record(10, 0.0)]),                  # last record: both correct
+        _run(tmp_path, "mssg", {"name": "mssg_sim", "model": {"type": "mssg"}}, [_eval_record(10, 3.0)]),
+        _run(tmp_path, "gru", {"name": "gbd_gru_sim", "model": {"type": "gbd", "text_encoder": {"type": "gru"}}},
+             eval_json={k: v for k, v in _eval_record(0, 0.3).items() if k not in ("type", "step", "split")}),
+        _run(tmp_path, "det", {"name": "detector_sim", "model": {"type": "detector"}}, [_eval_record(3, 9.0)]),
+    ]
+    bench = tmp_path / "bench.json"
+    bench.write_text(json.dumps({"rows": [{"name": "mssg_sim", "ms_median": 40.0},
+                                          {"name": "gbd_gru_sim", "ms_median": 80.0}],
+                                 "ratios": {"mssg_over_gbd": 0.5}}))
+    out = tmp_path / "table.md"
+    assert main(["--runs", *map(str, runs), "--benchmark", str(bench), "--out", str(out)]) == 0
+    lines = out.read_text().splitlines()
+    body = [line for line in lines[2:] if line.startswith("| ")]
+    assert [line.split("|")[1].strip() for line in body] == ["GBD-GRU", "MSSG", "MSSG+Pre"]
+    cells = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:7]] for line in body}
+    assert cells["MSSG+Pre"] == ["100.0", "100.0", "100.0", "100.0", "-"]
+    assert cells["MSSG"] == ["50.0", "50.0", "50.0", "50.0", "40.0"]
+    # 0.3 m along x on a 2 m wide car: BEV IoU 0.74 (> 0.5 and > 0.7), so GBD-GRU gets both right
+    assert cells["GBD-GRU"] == ["100.0", "100.0", "100.0", "100.0", "80.0"]
+    assert any("0.50" in line for line in lines)
+    assert out.read_text() in capsys.readouterr().out
+
+
+def test_run_without_evaluation_is_a_clear_error(tmp_path, caplog):
+    run = _run(tmp_path, "empty", {"name": "mssg_sim", "model": {"type": "mssg"}})
+    assert main(["--runs", str(run)]) == 2
+    assert "no evaluation" in caplog.text
+    assert main(["--runs", str(tmp_path / "missing")]) == 2

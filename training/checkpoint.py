@@ -174,8 +174,6 @@ def _init_image_encoder(encoder: nn.Module, pretrained) -> None:
     log.info("image encoder: ResNet-%d weights from %s", encoder.depth, path)
 
 
-
-
 def build_model(config: dict) -> nn.Module:
     """A fresh model from a full config (``model`` section); BERT weights come from the pretrained folder."""
     return _build(config, None, with_weights=True)

@@ -15,6 +15,7 @@ import argparse
 import json
 import logging
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -52,6 +53,16 @@ def tag_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+def publish_readme_pictures(gallery: Path, drawn: dict, target: Path | None) -> None:
+    """Copy one success and one failure case where the README shows them (BEV + CAM_FRONT each)."""
+    if target is None or not target.is_dir():
+        return
+    for side, name in (("best", "embedded_success.png"), ("worst", "embedded_failure.png")):
+        if drawn.get(side):
+            shutil.copyfile(gallery / side / f"{drawn[side][0]}.png", target / name)
+            log.info("README picture: %s", target / name)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m training.quickstart", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -60,6 +71,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="simulator seed")
     p.add_argument("--set", dest="overrides", action="append", default=[], help="training config overrides")
     p.add_argument("--gallery", type=int, default=6, help="best and worst cases to draw")
+    p.add_argument("--readme-pictures", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "images",
+                   help="folder where the README's example pictures are refreshed (skipped when it does not exist)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -91,7 +104,8 @@ def main(argv=None) -> int:
         evals[name] = json.loads(target.read_text())
     from training.gallery import write_gallery
 
-    write_gallery(sim, ann, out / "val_predictions.json", out / "gallery", per_side=args.gallery)
+    drawn = write_gallery(sim, ann, out / "val_predictions.json", out / "gallery", per_side=args.gallery)
+    publish_readme_pictures(out / "gallery", drawn, args.readme_pictures)
     table = "\n\n".join([
         "## MSSG on the embedded default (val)",
         table_markdown([("MSSG", evals["plain"]), ("MSSG, shuffled commands", evals["shuffled"])]),

@@ -218,7 +218,7 @@ def train(args) -> dict:
             scheduler.step()
             step += 1
             if step % log_every == 0 or step == total_steps:
-                record = {k: dist_utils.all_reduce_mean(float(v), info, device) for k, v in losses.items()
+                record = {k: dist_utils.all_reduce_mean(float(v.detach()), info, device) for k, v in losses.items()
                           if torch.is_tensor(v) and v.numel() == 1}
                 record.update(type="train", step=step, epoch=epoch, lr=scheduler.get_last_lr()[0],
                               elapsed_s=round(time.time() - t0, 2))

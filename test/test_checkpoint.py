@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -74,6 +75,10 @@ def test_round_trip_gives_identical_predictions(tmp_path, text_type):
     assert {"config.json", "model.safetensors", "text_encoder/tokenizer.json"} <= set(names)
     assert ("text_encoder/config.json" in names) == (text_type == "bert")
     assert_no_pickle(out)
+    umask = os.umask(0)
+    os.umask(umask)
+    for name in ("config.json", "model.safetensors"):  # the umask's mode, not safetensors' owner-only 0600
+        assert (out / name).stat().st_mode & 0o777 == 0o666 & ~umask, name
     saved = json.loads((out / "config.json").read_text())
     assert saved["model"] == cfg["model"] and saved["provenance"]["text_encoder_source"]
     loaded = load_model(out)

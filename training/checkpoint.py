@@ -206,6 +206,15 @@ def _atomic_directory(out_dir: Path, write: Callable[[Path], None]) -> Path:
     return out_dir
 
 
+def _save_tensors(tensors: dict, path: Path, metadata: Optional[dict] = None) -> None:
+    """safetensors writes owner-only (0600) files whatever the umask; give them the usual mode so a node
+    running as another user can read the checkpoint."""
+    save_file(tensors, str(path), metadata=metadata)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
 def _write_checkpoint(folder: Path, model: nn.Module, config: dict) -> None:
     _model_section(config)
     config = copy.deepcopy(config)
@@ -215,7 +224,7 @@ def _write_checkpoint(folder: Path, model: nn.Module, config: dict) -> None:
         config.setdefault("provenance", {})["text_encoder_source"] = str(resolve_text_encoder_path(text_cfg))
     (folder / CONFIG_FILE).write_text(json.dumps(config, indent=2), encoding="utf-8")
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(tensors, str(folder / WEIGHTS_FILE), metadata={"format": "pt"})
+    _save_tensors(tensors, folder / WEIGHTS_FILE, metadata={"format": "pt"})
     text_encoder = getattr(model, "text_encoder", None)
     if text_encoder is None:
         return
@@ -344,7 +353,7 @@ def save_training_state(out_dir, model: nn.Module, config: dict, optimizer: torc
 
     def write(folder: Path) -> None:
         _write_checkpoint(folder, model, config)
-        save_file(tensors, str(folder / STATE_TENSORS))
+        _save_tensors(tensors, folder / STATE_TENSORS)
         (folder / STATE_JSON).write_text(json.dumps(state, indent=1), encoding="utf-8")
 
     return _atomic_directory(Path(out_dir), write)

@@ -1,0 +1,84 @@
+"""training.train end to end on the simulator: checkpoints, resume after a kill, and torchrun on 2 CPU processes."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from training.checkpoint import load_model
+
+TINY = ["--set", "eval.max_commands=8", "--set", "train.log_every=1", "--set", "train.batch_size=2"]
+
+
+def _env():
+    return dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
+
+
+def _train_cmd(sim_dataroot: Path, out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "training.train", "--config", "mssg_sim.yaml", "--out", str(out), "--dataroot",
+            str(sim_dataroot), "--quiet", *TINY, *extra]
+
+
+def _records(run: Path, kind: str) -> list[dict]:
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    return [r for r in map(json.loads, lines) if r["type"] == kind]
+
+
+def test_resume_after_kill_continues_at_the_saved_step(sim_dataroot, tmp_path):
+    run = tmp_path / "run"
+    cmd = _train_cmd(sim_dataroot, run, "--max-steps", "12", "--set", "train.save_every_steps=3")
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    state = run / "last" / "training_state.json"
+    deadline = time.time() + 300
+    try:
+        while not state.exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.2)
+        assert state.exists(), f"no checkpoint in {run / 'last'} (exit {proc.poll()}): {proc.stderr.read()[-2000:]}"
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait()
+    killed_at = max(r["step"] for r in _records(run, "train"))
+    assert killed_at < 12, "the run finished before it could be killed: make it longer"
+    saved_step = json.loads(state.read_text())["extra"]["step"] if "extra" in json.loads(state.read_text()) else None
+    subprocess.run(cmd + ["--resume"], env=_env(), check=True, capture_output=True, timeout=600)
+    steps = [r["step"] for r in _records(run, "train")]
+    resumed = steps[steps.index(killed_at) + 1:] if killed_at in steps else steps
+    assert resumed[0] <= killed_at + 1 and resumed[-1] == 12, f"steps after resume: {resumed}"
+    assert resumed[0] > 1, f"--resume restarted from scratch: {steps}"
+    if saved_step is not None:
+        assert resumed[0] == saved_step + 1
+    assert _records(run, "eval")[-1]["step"] == 12
+    model = load_model(run / "model")
+    assert sum(p.numel() for p in model.parameters()) > 0
+    assert not list(run.rglob("*.pt")) and not list(run.rglob("*.pkl")), "no pickle checkpoints"
+
+
+def test_torchrun_two_cpu_processes(sim_dataroot, tmp_path):
+    run = tmp_path / "ddp"
+    cmd = _train_cmd(sim_dataroot, run, "--max-steps", "3")
+    cmd[1:3] = ["-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port", str(29500 + os.getpid() % 500),
+                "-m", "training.train"]
+    result = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    steps = [r["step"] for r in _records(run, "train")]
+    assert steps == [1, 2, 3], f"rank 0 alone logs each step once: {steps}"
+    assert (run / "model" / "model.safetensors").is_file() and (run / "last" / "training_state.json").is_file()
+    load_model(run / "model")
+
+
+def test_help_explains_itself():
+    out = subprocess.run([sys.executable, "-m", "training.train", "--help"], capture_output=True, text=True, check=True)
+    for flag in ("--config", "--out", "--dataroot", "--version", "--max-steps", "--resume", "--init-from", "--set"):
+        assert flag in out.stdout
+
+
+def test_missing_dataroot_is_a_clear_error(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "training.train", "--config", "mssg_sim.yaml", "--out",
+                          str(tmp_path / "r"), "--dataroot", str(tmp_path / "nope")], capture_output=True, text=True,
+                         env=_env())
+    assert out.returncode != 0 and "nope" in out.stderr and "does not exist" in out.stderr

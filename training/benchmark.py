@@ -132,7 +132,14 @@ def main(argv=None) -> int:
     p.add_argument("--runs", type=int, default=20, help="timed runs per row (>= 20)")
     p.add_argument("--warmup", type=int, default=3, help="untimed warm-up runs")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
-    p.add_argument("--json", type=Path, help="write {machine, rows, ratios} here")
+    p.add_argument("--node", type=Path, metavar="MODEL_DIR",
+                   help="also run the grounder node on this checkpoint and report end-to-end latency, node overhead, "
+                        "delivery and RSS at 10 and 20 Hz (lidar_grounding_ros.benchmark_node) under 'node'")
+    p.add_argument("--node-duration", type=float, default=20.0, help="seconds of replay per rate for --node "
+                                                                     "(600 for the 10-minute soak)")
+    p.add_argument("--pointcloud2", action="store_true",
+                   help="also compare PointCloud2 -> numpy against the per-field copy (under 'pointcloud2')")
+    p.add_argument("--json", type=Path, help="write {machine, rows, ratios[, node, pointcloud2]} here")
     p.add_argument("--_row", nargs=2, metavar=("CONFIG", "CHECKPOINT"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args._row:
@@ -165,6 +172,16 @@ def main(argv=None) -> int:
     print(format_table(rows))
     for k, v in ratios.items():
         print(f"{k}: {v:.3f}")
+    if args.pointcloud2:
+        from lidar_grounding_ros import benchmark_pc2
+
+        result["pointcloud2"] = benchmark_pc2.run()
+        print(benchmark_pc2.format_table(result["pointcloud2"]))
+    if args.node:
+        from lidar_grounding_ros import benchmark_node
+
+        result["node"] = benchmark_node.run(args.node, duration_s=args.node_duration, threads=args.threads)
+        print(benchmark_node.format_table(result["node"]))
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
     return 0

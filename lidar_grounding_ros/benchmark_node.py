@@ -26,7 +26,6 @@ import argparse
 import json
 import os
 import re
-import signal
 import subprocess
 import sys
 import tempfile
@@ -37,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from lidar_grounding_ros import messages
-from lidar_grounding_ros.dds import ensure_ros_env, ros_env
+from lidar_grounding_ros.dds import ensure_ros_env, ros_env, stop_process_group
 from lidar_grounding_ros.pointcloud2 import array_to_cloud
 
 REPO = Path(__file__).resolve().parents[1]
@@ -127,16 +126,6 @@ def _start_node(model_dir: Path, frame: dict, log_path: Path, threads: int):
                             start_new_session=True)
 
 
-def _stop(process) -> None:
-    if process.poll() is None:
-        os.killpg(process.pid, signal.SIGINT)
-        try:
-            process.wait(15)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait(5)
-
-
 def _percentile(values, q) -> float:
     return float(np.percentile(values, q)) if len(values) else float("nan")
 
@@ -210,7 +199,7 @@ def run(model_dir, duration_s: float = 5.0, rates=(10.0, 20.0), threads: int = 2
                 "rss_mb_start": rss[0], "rss_mb_end": rss[-1], "rss_mb_peak": float(np.nanmax(rss)),
             })
     finally:
-        _stop(node)
+        stop_process_group(node)
         harness.close()
     return rows
 

@@ -6,6 +6,8 @@ user already set win; only absent ones are filled in.
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
 from pathlib import Path
 
 FASTDDS_PROFILE = Path(__file__).resolve().parent / "config" / "fastdds_large_data.xml"
@@ -32,3 +34,18 @@ def ensure_ros_env() -> None:
     for key, value in ros_env().items():
         if os.environ.get(key) != value:
             os.environ[key] = value
+
+
+def stop_process_group(process: subprocess.Popen | None, grace_s: float = 15.0) -> int | None:
+    """Stop a ROS process started with ``start_new_session=True``: SIGINT to its group, so rclpy shuts
+    down cleanly, then SIGKILL after ``grace_s``. Returns its exit code (None for no process)."""
+    if process is None:
+        return None
+    if process.poll() is None:
+        os.killpg(process.pid, signal.SIGINT)
+        try:
+            process.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(5)
+    return process.returncode

@@ -2,8 +2,6 @@
 training.metrics on the same records), replay timing and recording (a real rclpy echo participant),
 and say. Every wait is bounded and every subprocess is killed."""
 import json
-import os
-import signal
 import subprocess
 import sys
 import threading
@@ -14,7 +12,7 @@ import numpy as np
 import pytest
 
 from lidar_grounding_ros import bags, messages
-from lidar_grounding_ros.dds import ensure_ros_env
+from lidar_grounding_ros.dds import ensure_ros_env, stop_process_group
 from lidar_grounding_ros.dds import ros_env as with_dds_defaults
 from lidar_grounding_ros.pointcloud2 import array_to_cloud, cloud_to_array
 
@@ -33,16 +31,6 @@ def write_bag(path, items, storage="mcap"):
             if topic not in connections:
                 connections[topic] = writer.add_connection(topic, msgtype, typestore=store)
             writer.write(connections[topic], stamp, store.serialize_cdr(msg, msgtype))
-
-
-def kill(process):
-    if process.poll() is None:
-        os.killpg(process.pid, signal.SIGINT)
-        try:
-            process.wait(10)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait(5)
 
 
 # ------------------------------------------------------------------------- make_bag on the embedded data
@@ -236,7 +224,7 @@ def test_replay_timing_remap_and_record(tmp_path, ros_env):
         replay.wait(120)
     finally:
         if replay is not None:
-            kill(replay)
+            stop_process_group(replay, grace_s=10)
         echo.close()
     text = (tmp_path / "replay.log").read_text()
     assert replay.returncode == 0, text
@@ -277,7 +265,7 @@ def test_say_reaches_a_late_subscriber(ros_env):
             time.sleep(0.05)
         out, err = say.communicate(timeout=60)
     finally:
-        kill(say)
+        stop_process_group(say, grace_s=10)
         if echo is not None:
             echo.close()
     assert echo.commands == ["park behind the bus"], err

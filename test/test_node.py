@@ -4,8 +4,6 @@ The test process plays the sensors (clouds, camera) and the passenger (command) 
 listens to the markers. Waits are bounded; the node process is always killed; its log is printed
 on failure.
 """
-import os
-import signal
 import subprocess
 import sys
 import threading
@@ -15,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lidar_grounding_ros.dds import ensure_ros_env, ros_env
+from lidar_grounding_ros.dds import ensure_ros_env, ros_env, stop_process_group
 
 # The publishing side needs the large-data Fast DDS profile before any participant of this process
 # exists (profiles load once per process), so set it at import, i.e. at collection time.
@@ -113,17 +111,6 @@ def start_node(checkpoint_dir, env, log_path, *extra):
                             start_new_session=True)
 
 
-def stop_node(process) -> int:
-    if process.poll() is None:
-        os.killpg(process.pid, signal.SIGINT)
-        try:
-            process.wait(15)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait(5)
-    return process.returncode
-
-
 def cloud_msg(points, stamp_ns, fields=("x", "y", "z", "intensity", "ring")):
     return array_to_cloud(points, messages.make_header(R, stamp_ns, "LIDAR_TOP"), fields)
 
@@ -206,7 +193,7 @@ def test_node_end_to_end(checkpoint, tester, ros_env, nuscenes_samples_dir, tmp_
         for line in ("grounding stopped", "bad_cloud 2", "empty_cloud 1"):
             assert line in text, f"{line!r} missing from the node log\n{text}"
     finally:
-        code = stop_node(node)
+        code = stop_process_group(node)
     assert code == 0, f"the node exited with {code} on SIGINT\n{node_log()}"
 
 

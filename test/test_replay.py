@@ -6,8 +6,6 @@ with ``training.evaluate --checkpoint ... --predictions-out`` on the same comman
 (1e-4), same metrics. Waits are bounded, both subprocesses are always killed, logs shown on failure.
 """
 import json
-import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -17,6 +15,7 @@ import pytest
 
 from lidar_grounding_ros import bags, messages
 from lidar_grounding_ros.dds import ros_env as with_dds_defaults
+from lidar_grounding_ros.dds import stop_process_group
 
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not installed")
 
@@ -44,16 +43,6 @@ def plumbing_checkpoint(out: Path, dataroot: Path) -> Path:
     tiny["data"]["front_camera_filter"] = True
     torch.manual_seed(2)
     return save_model(build_model(tiny), tiny, out / "model")
-
-
-def stop(process) -> None:
-    if process is not None and process.poll() is None:
-        os.killpg(process.pid, signal.SIGINT)
-        try:
-            process.wait(15)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait(5)
 
 
 def run_cli(*args, timeout=600):
@@ -97,8 +86,8 @@ def test_replayed_bag_gives_the_offline_boxes(sim_dataroot, tmp_path, ros_env):
             except subprocess.TimeoutExpired:
                 pytest.fail(f"replay did not finish in 300 s\n{replay_log.read_text()}\n{node_log.read_text()}")
     finally:
-        stop(replay)
-        stop(node)
+        stop_process_group(replay)
+        stop_process_group(node)
     logs = f"--- replay ---\n{replay_log.read_text()}\n--- node ---\n{node_log.read_text()}"
     assert replay.returncode == 0, logs
 

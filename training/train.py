@@ -77,11 +77,30 @@ def epoch_batches(n: int, batch_size: int, epoch: int, seed: int, rank: int = 0,
         ([order.tolist()] if len(order) else [])
 
 
+def param_groups(model: torch.nn.Module, lr: float, lr_scale: dict | None) -> list[dict]:
+    """One group per `train.lr_scale` prefix (e.g. {text_encoder: 0.05}: pretrained BERT layers fine-tuned
+    at 1/20 of the lr, so the language features are adapted rather than overwritten), plus the rest at lr."""
+    lr_scale = {str(k): float(v) for k, v in (lr_scale or {}).items()}
+    groups = {prefix: [] for prefix in lr_scale}
+    rest = []
+    for name, param in model.named_parameters():
+        if not param.requires_grad:
+            continue
+        prefix = next((pre for pre in lr_scale if name == pre or name.startswith(pre + ".")), None)
+        (groups[prefix] if prefix is not None else rest).append(param)
+    empty = [pre for pre, params in groups.items() if not params]
+    if empty:
+        raise ValueError(f"train.lr_scale: no trainable parameters under {empty} "
+                         f"(top-level modules: {sorted({n.split('.')[0] for n, _ in model.named_parameters()})})")
+    return [{"params": rest, "lr": lr}] + [{"params": groups[pre], "lr": lr * lr_scale[pre], "name": pre}
+                                           for pre in lr_scale]
+
+
 def build_optimizer(train_cfg: dict, model: torch.nn.Module, total_steps: int):
-    params = [p for p in model.parameters() if p.requires_grad]
     opt_type = train_cfg.get("optimizer", "adamw").lower()
     lr = float(train_cfg.get("lr", 1e-3))
     wd = float(train_cfg.get("weight_decay", 0.01))
+    params = param_groups(model, lr, train_cfg.get("lr_scale"))
     if opt_type == "adamw":
         optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=wd, betas=(0.95, 0.99))
     elif opt_type == "sgd":
@@ -92,7 +111,8 @@ def build_optimizer(train_cfg: dict, model: torch.nn.Module, total_steps: int):
     if sched_type == "onecycle":
         low, high = train_cfg.get("momentum_range", [0.85, 0.95])
         scheduler = torch.optim.lr_scheduler.OneCycleLR(
-            optimizer, max_lr=lr, total_steps=max(total_steps, 1), pct_start=float(train_cfg.get("pct_start", 0.4)),
+            optimizer, max_lr=[group["lr"] for group in optimizer.param_groups], total_steps=max(total_steps, 1),
+            pct_start=float(train_cfg.get("pct_start", 0.4)),
             base_momentum=low, max_momentum=high, div_factor=float(train_cfg.get("div_factor", 10.0)),
             final_div_factor=float(train_cfg.get("final_div_factor", 100.0)), cycle_momentum=True)
     elif sched_type == "step":
@@ -122,6 +142,20 @@ def init_from(model: torch.nn.Module, model_dir: Path) -> dict:
     model.load_state_dict(own)
     skipped = sorted(set(source) - set(matched))
     return {"loaded": len(matched), "skipped": len(skipped), "total_in_model": len(own)}
+
+
+def resume_state(state_dir: Path, model, optimizer, scheduler, total_steps: int) -> dict:
+    """Restore RUN/last. When the schedule length changed (another --max-steps or epochs), the saved
+    scheduler would run past its end, so a fresh schedule of the new length is fast-forwarded instead."""
+    state = load_training_state(state_dir, model, optimizer)
+    saved_total = state.get("total_steps")
+    if saved_total is None or int(saved_total) == total_steps:
+        load_training_state(state_dir, model, optimizer, scheduler)
+    else:
+        log.warning("schedule length changed from %d to %d steps: the lr schedule continues on the new length",
+                    int(saved_total), total_steps)
+        scheduler.last_epoch = int(state["step"])
+    return state
 
 
 def run_evaluation(model, dataset, config: dict, device: str, progress: bool) -> dict:
@@ -168,7 +202,7 @@ def train(args) -> dict:
     if args.resume:
         if not (out / "last" / "model.safetensors").is_file():
             raise FileNotFoundError(f"--resume: no checkpoint in {out / 'last'}")
-        state = load_training_state(out / "last", model, optimizer, scheduler)
+        state = resume_state(out / "last", model, optimizer, scheduler, total_steps)
         step, best = int(state["step"]), float(state.get("best", -math.inf))
         log.info("resumed from %s at step %d", out / "last", step)
     ddp_model = torch.nn.parallel.DistributedDataParallel(model) if info.enabled else model
@@ -181,7 +215,8 @@ def train(args) -> dict:
 
     def save_last() -> None:
         if info.is_main:
-            save_training_state(out / "last", model, config, optimizer, scheduler, {"step": step, "best": best})
+            save_training_state(out / "last", model, config, optimizer, scheduler,
+                                {"step": step, "best": best, "total_steps": total_steps})
 
     def evaluate_and_keep_best(epoch: int) -> dict:
         nonlocal best

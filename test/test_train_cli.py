@@ -7,8 +7,6 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
-
 from training.checkpoint import load_model
 
 TINY = ["--set", "eval.max_commands=8", "--set", "train.log_every=1", "--set", "train.batch_size=2"]
@@ -82,3 +80,22 @@ def test_missing_dataroot_is_a_clear_error(tmp_path):
                           str(tmp_path / "r"), "--dataroot", str(tmp_path / "nope")], capture_output=True, text=True,
                          env=_env())
     assert out.returncode != 0 and "nope" in out.stderr and "does not exist" in out.stderr
+
+
+def test_sweep_trains_one_run_per_value_and_resumes_without_retraining(sim_dataroot, tmp_path):
+    out = tmp_path / "gamma"
+    cmd = [sys.executable, "-m", "training.sweep", "--config", "mssg_sim.yaml", "--dataroot", str(sim_dataroot),
+           "--key", "model.loss.gamma", "--values", "0.1", "1.0", "--out", str(out), "--max-steps", "2",
+           "--parallel", "2", *TINY]
+    result = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    sweep = json.loads((out / "sweep.json").read_text())
+    assert [row["value"] for row in sweep["rows"]] == ["0.1", "1.0"] and all(r["step"] == 2 for r in sweep["rows"])
+    for value in ("0.1", "1.0"):
+        config = json.loads((out / f"model.loss.gamma={value}" / "config.json").read_text())
+        assert config["model"]["loss"]["gamma"] == float(value)
+    assert "| model.loss.gamma |" in result.stdout and "| 1.0 |" in result.stdout
+    before = (out / "model.loss.gamma=0.1" / "metrics.jsonl").read_text()
+    again = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and "0 of 2 values to train" in again.stderr
+    assert (out / "model.loss.gamma=0.1" / "metrics.jsonl").read_text() == before

@@ -16,7 +16,12 @@ barrier 1, motorcycle/bicycle 0.85, pedestrian/cone 0.175) and keeps the best ``
 than K survive). ``predict(batch)`` is the grounding API (one box per sample: the top detection) so
 the generic train/evaluate loop runs; the real detection metrics are in ``training.detection_eval``.
 
-Keys (``model``): ``point_encoder``, ``bev_backbone``, ``head`` (``head_channels`` 64,
+With ``model.image_encoder`` (+ ``model.image_lifting``) the detector has MSSG + Img's image branch
+(``models.image_lifting``, the paper's Table 4 ablation): the lifted image BEV map is concatenated with the
+point BEV map before the head, and ``bev`` (what the head and GBD's RoI pooling read) is that
+concatenation, ``bev_channels`` wide.
+
+Keys (``model``): ``point_encoder``, ``bev_backbone``, ``image_encoder``/``image_lifting`` (optional), ``head`` (``head_channels`` 64,
 ``sub_head_convs`` 2), ``decode`` (``pre_max`` 500, ``num_proposals`` 128, ``score_threshold`` 0,
 ``nms_dist2`` per class or one value), ``loss`` (training.losses.DetectionLoss).
 """
@@ -29,6 +34,7 @@ from torch import nn
 
 from models.bev_backbone import build_bev_backbone
 from models.heads import CenterGridCoder, GroundingHead
+from models.image_lifting import ImageBEVBranch, build_image_branch
 from models.point_encoders import build_point_encoder
 
 # training.classes.SUPER_CLASSES order (models/ must not import training/; test_detector checks they agree)
@@ -72,10 +78,13 @@ def circle_nms(centers: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor
 class CenterPointDetector(nn.Module):
     def __init__(self, point_encoder: nn.Module, bev_backbone: nn.Module, det_head: GroundingHead,
                  coder: CenterGridCoder, pre_max: int = 500, num_proposals: int = 128, score_threshold: float = 0.0,
-                 nms_dist2: Sequence[float] = tuple(CIRCLE_NMS_DIST2.values()), criterion: Optional[nn.Module] = None):
+                 nms_dist2: Sequence[float] = tuple(CIRCLE_NMS_DIST2.values()), criterion: Optional[nn.Module] = None,
+                 image_branch: Optional[ImageBEVBranch] = None):
         super().__init__()
         self.point_encoder = point_encoder
         self.bev_backbone = bev_backbone
+        self.image_branch = image_branch
+        self.bev_channels = bev_backbone.out_channels + (image_branch.out_channels if image_branch is not None else 0)
         self.det_head = det_head
         self.coder = coder
         self.pre_max = int(pre_max)
@@ -89,14 +98,17 @@ class CenterPointDetector(nn.Module):
             raise ValueError(f"model.decode.nms_dist2 needs {NUM_CLASSES} values (one per class), got {len(nms_dist2)}")
         self.criterion = criterion
 
-    def features(self, points) -> torch.Tensor:
-        """BEV features (B, C, H, W) that the head reads (and GBD's RoI pooling samples)."""
-        return self.bev_backbone(self.point_encoder(points))
-
-    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+    def features(self, batch: dict) -> torch.Tensor:
+        """BEV features (B, bev_channels, H, W) that the head reads (and GBD's RoI pooling samples)."""
         if batch.get("points") is None:
             raise KeyError(f"batch needs 'points', got keys {sorted(batch)}")
-        bev = self.features(batch["points"])
+        bev = self.bev_backbone(self.point_encoder(batch["points"]))
+        if self.image_branch is not None:
+            bev = torch.cat([bev, self.image_branch(batch, bev)], dim=1)
+        return bev
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        bev = self.features(batch)
         out = self.det_head(bev)
         out["bev"] = bev
         return out
@@ -145,10 +157,19 @@ def build_detector(model_cfg: dict, criterion: Optional[nn.Module] = None) -> Ce
         raise ValueError(f"model.point_encoder is required (got sections {sorted(model_cfg)})")
     point_encoder = build_point_encoder(model_cfg["point_encoder"])
     bev_backbone = build_bev_backbone(model_cfg.get("bev_backbone", {}), point_encoder.out_channels)
+    voxelizer = point_encoder.voxelizer
+    stride = point_encoder.stride * bev_backbone.stride
+    coder = CenterGridCoder(voxelizer.point_cloud_range, [v * stride for v in voxelizer.voxel_size[:2]])
+    image_branch = None
+    head_in = bev_backbone.out_channels
+    if model_cfg.get("image_encoder") is not None:
+        image_branch = build_image_branch(model_cfg["image_encoder"], model_cfg.get("image_lifting", {}), coder.origin,
+                                          coder.cell_size)
+        head_in += image_branch.out_channels
     head_cfg = dict(model_cfg.get("head", {}))
     head_cfg.pop("type", None)
     try:
-        det_head = GroundingHead(bev_backbone.out_channels, num_classes=NUM_CLASSES, **head_cfg)
+        det_head = GroundingHead(head_in, num_classes=NUM_CLASSES, **head_cfg)
     except TypeError as e:
         raise ValueError(f"model.head: {e}") from None
     nn.init.constant_(det_head.sub_heads["heatmap"][-1].bias, HEATMAP_PRIOR_BIAS)
@@ -163,11 +184,8 @@ def build_detector(model_cfg: dict, criterion: Optional[nn.Module] = None) -> Ce
         dist2 = [float(dist2)] * NUM_CLASSES
     elif dist2 is None:
         dist2 = list(CIRCLE_NMS_DIST2.values())
-    voxelizer = point_encoder.voxelizer
-    stride = point_encoder.stride * bev_backbone.stride
-    coder = CenterGridCoder(voxelizer.point_cloud_range, [v * stride for v in voxelizer.voxel_size[:2]])
     try:
         return CenterPointDetector(point_encoder, bev_backbone, det_head, coder, nms_dist2=dist2,
-                                   criterion=criterion, **decode)
+                                   criterion=criterion, image_branch=image_branch, **decode)
     except TypeError as e:
         raise ValueError(f"model.decode: {e}") from None

@@ -77,7 +77,7 @@ class GBD(nn.Module):
             raise ValueError(f"model.matching.temperature must be in (0, {MAX_TEMPERATURE}], got {temperature}")
         self.detector = detector.requires_grad_(False).eval()
         self.text_encoder = text_encoder
-        roi_channels = 5 * detector.bev_backbone.out_channels
+        roi_channels = 5 * detector.bev_channels
         self.roi_mlp = _mlp(roi_channels, int(hidden_dim), int(latent_dim))
         self.text_mlp = _mlp(text_encoder.out_channels, int(hidden_dim), int(latent_dim))
         log_t = torch.tensor(math.log(float(temperature)))

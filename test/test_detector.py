@@ -313,3 +313,32 @@ def test_proposals_cli_writes_k_boxes_per_command_and_gbd_stays_under_its_upper_
     bound, result = upper_bound(props, anns), evaluate_predictions(predictions, anns)
     for t in ("A", "B"):
         assert result["bev_ap"][t] <= 100 * bound["ratio"][t] + 1e-9
+
+
+def test_detector_with_image_branch_reads_the_image_and_round_trips(sim_dataroot, tmp_path):
+    """Table 4's detector + Img: the lifted CAM_FRONT map is concatenated before the head (and GBD's RoI
+    pooling sees the wider map); without an image the branch gives zeros, as MSSG + Img does."""
+    from models.gbd import GBD
+    from training.data_setup import build_dataset
+    from training.sample import collate
+
+    config = load_config("detector_img_sim.yaml", [f"data.dataroot={sim_dataroot}"])
+    model = build_model(config).eval()
+    assert model.bev_channels == model.bev_backbone.out_channels + model.image_branch.out_channels
+    batch = collate([build_dataset(config, "val")[i] for i in range(2)])
+    with torch.no_grad():
+        bev = model.features(batch)
+        no_image = model.features({k: v for k, v in batch.items() if k != "images"})
+        dark = model.features({**batch, "images": torch.zeros_like(batch["images"])})
+    width = model.bev_backbone.out_channels
+    assert bev.shape[1] == model.bev_channels
+    assert torch.equal(bev[:, :width], no_image[:, :width]) and not no_image[:, width:].any()
+    assert not torch.allclose(bev[:, width:], dark[:, width:])  # the image content reaches the map
+    save_model(model, config, tmp_path / "det_img")
+    loaded = load_model(tmp_path / "det_img")
+    a, b = model.detect(batch), loaded.detect(batch)
+    assert torch.equal(a["boxes"], b["boxes"])
+    text = torch.nn.Linear(1, 1)
+    text.out_channels = 1
+    gbd = GBD(model, text, latent_dim=8, hidden_dim=8)
+    assert gbd.roi_mlp[0].in_features == 5 * model.bev_channels

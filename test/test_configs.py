@@ -1,5 +1,4 @@
 """Every shipped config composes and builds; the CPU configs also run one prediction on a real-sized cloud."""
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -337,6 +337,11 @@ class Talk2CarDataset(torch.utils.data.Dataset):
         """The CAM_FRONT image file of a command (it may be absent from a dataroot without images)."""
         return self._keyframes[index].image_path
 
+    def keyframe(self, index: int) -> "_Keyframe":
+        """The LiDAR keyframe a command refers to (sample and sensor tokens, calibration), without loading
+        its points: the detector tools group commands by keyframe to run once per frame."""
+        return self._keyframes[index]
+
     def set_epoch(self, epoch: int) -> None:
         """Reseed the augmentation for a new epoch (only matters when ``seed`` is set)."""
         self.epoch = int(epoch)

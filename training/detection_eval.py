@@ -55,7 +55,7 @@ def _keyframe_groups(dataset) -> list[int]:
     """One command index per keyframe of the dataset (the detector runs once per keyframe)."""
     first: dict[str, int] = {}
     for i in range(len(dataset)):
-        first.setdefault(dataset._keyframes[i].sample_token, i)
+        first.setdefault(dataset.keyframe(i).sample_token, i)
     return list(first.values())
 
 
@@ -93,7 +93,7 @@ def _restrict_to_view(nusc, boxes: EvalBoxes, dataset, index_of_sample: dict, po
     kept = EvalBoxes()
     lo, hi = np.asarray(point_cloud_range[:3]), np.asarray(point_cloud_range[3:])
     for token in boxes.sample_tokens:
-        key = dataset._keyframes[index_of_sample[token]]
+        key = dataset.keyframe(index_of_sample[token])
         from_global = np.linalg.inv(_global_from_sensor(nusc, nusc.get("sample_data", key.lidar_token)))
         items = boxes[token]
         if not items:
@@ -113,7 +113,7 @@ def evaluate_detector(detector, dataset, point_cloud_range, front_camera: bool, 
     nusc = dataset.nusc
     cfg = config_factory("detection_cvpr_2019")
     indices = _keyframe_groups(dataset)
-    index_of_sample = {dataset._keyframes[i].sample_token: i for i in indices}
+    index_of_sample = {dataset.keyframe(i).sample_token: i for i in indices}
     tokens = list(index_of_sample)
     pred = predict_boxes(detector, dataset, indices, batch_size, device, progress)
     gt = load_gt_of_sample_tokens(nusc, tokens, DetectionBox)

@@ -45,9 +45,9 @@ def proposals_for_dataset(detector, dataset, batch_size: int = 4, device: str = 
     """``[{"command_token", "boxes": [{"center", "size", "yaw", "score"}, ...]}]`` for every command."""
     detector.eval()
     indices = list(range(len(dataset))) if indices is None else list(indices)
-    by_keyframe: dict[int, list[int]] = defaultdict(list)
+    by_keyframe: dict[str, list[int]] = defaultdict(list)
     for i in indices:
-        by_keyframe[id(dataset._keyframes[i])].append(i)
+        by_keyframe[dataset.keyframe(i).lidar_token].append(i)
     groups = list(by_keyframe.values())
     records: dict[int, dict] = {}
     for start in tqdm(range(0, len(groups), batch_size), desc="proposals", unit="batch", disable=not progress):

@@ -7,7 +7,10 @@ then the image BEV map when the model has an image branch), merged first: the pa
 ``G([L; P; I])``, a channel concatenation by default, or an element-wise sum / product (Sec. 3.4).
 
 Keys (``model.fusion``): ``channels`` (the fused width, default 128), ``bev_merge`` (``concat`` |
-``add`` | ``multiply``; add/multiply need maps of equal width).
+``add`` | ``multiply``; add/multiply need maps of equal width), ``bev_coords`` (false): append each cell
+centre's LiDAR-frame x, y and range (in units of ``COORD_SCALE_M``) to the merged map before ``g``.
+Convolutions and window attention are translation invariant, so without them the model cannot tell
+"the car on the left" or "the nearest car" from any other car (not in the paper; CoordConv, Liu et al. 2018).
 """
 from __future__ import annotations
 
@@ -18,13 +21,27 @@ import torch
 from torch import nn
 
 
+COORD_SCALE_M = 50.0
 BEV_MERGES = {"concat": lambda maps: torch.cat(maps, dim=1), "add": lambda maps: functools.reduce(torch.add, maps),
               "multiply": lambda maps: functools.reduce(torch.mul, maps)}
 
 
+def bev_coordinates(origin: Sequence[float], cell_size: Sequence[float], shape: Sequence[int]) -> torch.Tensor:
+    """(3, H, W): x, y and range of every cell centre (row = y, column = x), divided by COORD_SCALE_M."""
+    h, w = int(shape[0]), int(shape[1])
+    xs = float(origin[0]) + (torch.arange(w, dtype=torch.float32) + 0.5) * float(cell_size[0])
+    ys = float(origin[1]) + (torch.arange(h, dtype=torch.float32) + 0.5) * float(cell_size[1])
+    x, y = xs.view(1, w).expand(h, w), ys.view(h, 1).expand(h, w)
+    return torch.stack([x, y, torch.hypot(x, y)]) / COORD_SCALE_M
+
+
 class TextBEVFusion(nn.Module):
-    def __init__(self, bev_channels: Sequence[int], text_channels: int, channels: int = 128, bev_merge: str = "concat"):
+    def __init__(self, bev_channels: Sequence[int], text_channels: int, channels: int = 128, bev_merge: str = "concat",
+                 bev_coords: bool = False, grid: tuple[Sequence[float], Sequence[float]] | None = None):
         super().__init__()
+        if bev_coords and grid is None:
+            raise ValueError("model.fusion.bev_coords needs the BEV grid (origin, cell size) of the model")
+        self.grid = (tuple(grid[0]), tuple(grid[1])) if bev_coords else None
         self.bev_channels = [int(c) for c in bev_channels]
         if bev_merge not in BEV_MERGES:
             raise ValueError(f"model.fusion.bev_merge must be one of {list(BEV_MERGES)}, got {bev_merge!r}")
@@ -33,6 +50,7 @@ class TextBEVFusion(nn.Module):
                              f"got {self.bev_channels}")
         self.bev_merge = bev_merge
         merged = sum(self.bev_channels) if bev_merge == "concat" else self.bev_channels[0]
+        merged += 3 if bev_coords else 0
         self.bev_proj = nn.Sequential(nn.Conv2d(merged, channels, 1, bias=False),
                                       nn.BatchNorm2d(channels, eps=1e-3), nn.ReLU())
         self.text_proj = nn.Linear(text_channels, channels, bias=False)  # W_t
@@ -42,16 +60,22 @@ class TextBEVFusion(nn.Module):
         got = [m.shape[1] for m in bev_maps]
         if got != self.bev_channels:
             raise ValueError(f"fusion expects BEV maps with channels {self.bev_channels}, got {got}")
-        bev = self.bev_proj(BEV_MERGES[self.bev_merge](list(bev_maps)))
+        merged = BEV_MERGES[self.bev_merge](list(bev_maps))
+        if self.grid is not None:
+            coords = bev_coordinates(*self.grid, merged.shape[2:]).to(merged)
+            merged = torch.cat([merged, coords.expand(merged.shape[0], -1, -1, -1)], dim=1)
+        bev = self.bev_proj(merged)
         return self.text_proj(text)[:, :, None, None] * bev
 
 
-def build_fusion(cfg: dict, bev_channels: Sequence[int], text_channels: int) -> TextBEVFusion:
+def build_fusion(cfg: dict, bev_channels: Sequence[int], text_channels: int,
+                 grid: tuple[Sequence[float], Sequence[float]] | None = None) -> TextBEVFusion:
+    """``grid`` = (origin, cell size) of the BEV map in metres, used by ``bev_coords``."""
     cfg = dict(cfg)
     kind = cfg.pop("type", "product")
     if kind != "product":
         raise ValueError(f"model.fusion.type must be 'product', got {kind!r}")
     try:
-        return TextBEVFusion(bev_channels, text_channels, **cfg)
+        return TextBEVFusion(bev_channels, text_channels, grid=grid, **cfg)
     except TypeError as e:
         raise ValueError(f"model.fusion: {e}") from None

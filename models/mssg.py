@@ -103,7 +103,7 @@ def build_mssg(model_cfg: dict, tokenizer, bert: Optional[nn.Module] = None,
         image_branch = build_image_branch(model_cfg["image_encoder"], model_cfg.get("image_lifting", {}), coder.origin,
                                           coder.cell_size, bev_backbone.out_channels if same_width else None)
         bev_channels.append(image_branch.out_channels)
-    fusion = build_fusion(fusion_cfg, bev_channels, text_encoder.out_channels)
+    fusion = build_fusion(fusion_cfg, bev_channels, text_encoder.out_channels, grid=(coder.origin, coder.cell_size))
     wsa = build_wsa(model_cfg.get("wsa", {}), fusion.out_channels)
     head = build_head(model_cfg.get("head", {}), fusion.out_channels)
     return MSSG(point_encoder, bev_backbone, text_encoder, fusion, wsa, head, coder, criterion, image_branch)

@@ -372,3 +372,28 @@ def test_overfits_eight_sim_samples_and_language_picks_the_object(sim_dataroot):
     # the two commands of a keyframe share the point cloud: each must land on its own object, not the other's
     swapped = bev_iou_paired(predicted, batch["gt_boxes"].view(-1, 2, 7).flip(1).reshape(-1, 7))
     assert (iou > swapped).all(), f"own {iou.numpy().round(2)} vs other command's object {swapped.numpy().round(2)}"
+
+
+def test_bev_coordinates_are_the_cell_centres_of_the_head_grid():
+    """fusion.bev_coords: the appended channels are each cell's LiDAR-frame x, y and range, on the same grid
+    as the head's decoding, so a constant scene still gets position-dependent fused features."""
+    from models.fusion import COORD_SCALE_M, TextBEVFusion, bev_coordinates
+    from models.heads import CenterGridCoder
+
+    coder = CenterGridCoder([-20.0, 0.0, -5.0, 20.0, 60.0, 3.0], [1.0, 0.5])
+    coords = bev_coordinates(coder.origin, coder.cell_size, (120, 40)) * COORD_SCALE_M
+    xy = torch.tensor([[-19.7, 0.2], [3.3, 17.8], [19.9, 59.9]])
+    boxes = torch.cat([xy, torch.tensor([0.0, 1.0, 1.0, 1.0, 0.0]).expand(3, 5)], dim=1)
+    index = coder.encode(boxes, (120, 40))["index"]  # the cell the loss puts each GT box in
+    at = coords.flatten(1)[:, index].T
+    assert torch.all((at[:, 0] - xy[:, 0]).abs() <= 0.5) and torch.all((at[:, 1] - xy[:, 1]).abs() <= 0.25)
+    assert torch.allclose(at[:, 2], torch.hypot(at[:, 0], at[:, 1]))
+
+    fusion = TextBEVFusion([4], 8, channels=16, bev_coords=True, grid=(coder.origin, coder.cell_size)).eval()
+    fused = fusion([torch.ones(1, 4, 120, 40)], torch.ones(1, 8))
+    assert fused[0, :, 0, 0].ne(fused[0, :, 119, 39]).any()
+    plain = TextBEVFusion([4], 8, channels=16).eval()
+    flat = plain([torch.ones(1, 4, 120, 40)], torch.ones(1, 8))
+    assert torch.equal(flat[0, :, 0, 0], flat[0, :, 119, 39])
+    with pytest.raises(ValueError, match="bev_coords needs the BEV grid"):
+        TextBEVFusion([4], 8, bev_coords=True)

@@ -67,3 +67,25 @@ def test_run_without_evaluation_is_a_clear_error(tmp_path, caplog):
     assert main(["--runs", str(run)]) == 2
     assert "no evaluation" in caplog.text
     assert main(["--runs", str(tmp_path / "missing")]) == 2
+
+
+def test_detector_table_reads_detection_json_and_flags_image_and_augmentation(tmp_path, capsys):
+    def det_run(folder, image, augment, mean_ap, nds):
+        run = tmp_path / folder
+        run.mkdir()
+        model = {"type": "detector", **({"image_encoder": {"type": "resnet"}} if image else {})}
+        data = {"augment": {"scale_range": [0.95, 1.05]} if augment else None}
+        (run / "config.json").write_text(json.dumps({"model": model, "data": data}))
+        (run / "detection.json").write_text(json.dumps({"mean_ap": mean_ap, "nd_score": nds, "num_samples": 95}))
+        return run
+
+    runs = [det_run("img_aug", True, True, 0.41, 0.52), det_run("plain", False, False, 0.30, 0.40)]
+    assert main(["--detectors", *map(str, runs), "--out", str(tmp_path / "t4.md")]) == 0
+    lines = [l for l in (tmp_path / "t4.md").read_text().splitlines() if l.startswith("| ") and "`" in l]
+    cells = [[c.strip() for c in l.strip("|").split("|")] for l in lines]
+    assert [c[:4] for c in cells] == [["", "", "30.0", "40.0"], ["✓", "✓", "41.0", "52.0"]]
+    assert "95 val keyframes" in capsys.readouterr().out
+    mssg = _run(tmp_path, "mssg", {"model": {"type": "mssg"}}, [_eval_record(5, 0.0)])
+    assert main(["--detectors", str(mssg)]) == 2  # not a detector run
+    (runs[1] / "detection.json").unlink()
+    assert main(["--detectors", str(runs[1])]) == 2

@@ -10,6 +10,12 @@ The APs are the last ``eval`` record of ``RUN/metrics.jsonl`` (the final val eva
 ``RUN/eval.json`` (a ``training.evaluate --json`` result) when the run has no eval record. ms/frame
 is the ``ms_median`` of the ``--benchmark`` row named like the run's config or its folder.
 Detector runs are not grounding methods and are left out (with a warning).
+
+``--detectors DET_RUN...`` adds the paper's Table 4 (detection with and without image features and
+augmentation): each detector run's ``RUN/detection.json`` (``training.detection_eval --json``), with the
+Image column from ``model.image_encoder`` and the Aug column from ``data.augment`` in its config.
+
+    python -m training.compare --runs ... --detectors runs/det_sim runs/det_noaug runs/det_img_sim runs/det_img_noaug
 """
 from __future__ import annotations
 
@@ -93,16 +99,53 @@ def format_table(rows: list[dict], bench: dict | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def read_detector_run(run: Path) -> dict:
+    """``{"run", "image", "augment", "mean_ap", "nd_score", "num_samples"}`` of one detector run folder."""
+    config_path, detection = run / "config.json", run / "detection.json"
+    for path in (config_path, detection):
+        if not path.is_file():
+            raise FileNotFoundError(f"{run}: {path} is missing (detection.json comes from training.detection_eval "
+                                    f"--checkpoint {run}/model --json {detection})")
+    config = json.loads(config_path.read_text(encoding="utf-8"))
+    if config.get("model", {}).get("type") != "detector":
+        raise ValueError(f"{run} is not a detector run (model.type {config.get('model', {}).get('type')!r})")
+    summary = json.loads(detection.read_text(encoding="utf-8"))
+    if "mean_ap" not in summary or "nd_score" not in summary:
+        raise ValueError(f"{detection} lacks mean_ap/nd_score (not a training.detection_eval result)")
+    augment = config.get("data", {}).get("augment")
+    return {"run": str(run), "image": config["model"].get("image_encoder") is not None,
+            "augment": bool(augment), "mean_ap": float(summary["mean_ap"]), "nd_score": float(summary["nd_score"]),
+            "num_samples": summary.get("num_samples")}
+
+
+def format_detector_table(rows: list[dict]) -> str:
+    """Markdown in the layout of the paper's Table 4 (mAP and NDS in %)."""
+    lines = ["| Image | Aug | mAP | NDS | run |", "|:-:|:-:|---:|---:|---|"]
+    for r in sorted(rows, key=lambda r: (r["image"], r["augment"])):
+        lines.append(f"| {'✓' if r['image'] else ''} | {'✓' if r['augment'] else ''} | {100 * r['mean_ap']:.1f} | "
+                     f"{100 * r['nd_score']:.1f} | `{r['run']}` |")
+    counts = sorted({r["num_samples"] for r in rows if r["num_samples"] is not None})
+    if counts:
+        lines += ["", f"nuScenes detection metrics (devkit matching and AP) on {', '.join(map(str, counts))} val "
+                      "keyframes, objects inside the point-cloud range and CAM_FRONT."]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     p = argparse.ArgumentParser(prog="python -m training.compare", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--runs", nargs="+", required=True, type=Path, help="training run folders (RUN of training.train)")
+    p.add_argument("--runs", nargs="+", default=[], type=Path, help="training run folders (RUN of training.train)")
+    p.add_argument("--detectors", nargs="+", default=[], type=Path,
+                   help="detector run folders holding detection.json: adds Table 4 (image / augmentation ablation)")
     p.add_argument("--benchmark", type=Path, help="training.benchmark --json output, for the ms/frame column")
     p.add_argument("--out", type=Path, help="write the markdown table here (it is printed too)")
     args = p.parse_args(argv)
+    if not args.runs and not args.detectors:
+        p.error("give --runs and/or --detectors")
     try:
         runs = [read_run(r) for r in args.runs]
+        detectors = [read_detector_run(r) for r in args.detectors]
         bench = json.loads(args.benchmark.read_text(encoding="utf-8")) if args.benchmark else None
     except (FileNotFoundError, ValueError) as e:
         log.error("%s", e)
@@ -117,7 +160,10 @@ def main(argv=None) -> int:
     for name in sorted({n for n in names if names.count(n) > 1}):
         log.warning("several runs are %s; each gets its own row", name)
     rows.sort(key=lambda r: ROW_ORDER.index(r["name"]) if r["name"] in ROW_ORDER else len(ROW_ORDER))
-    table = format_table(rows, bench)
+    parts = [format_table(rows, bench)] if rows else []
+    if detectors:
+        parts.append(format_detector_table(detectors))
+    table = "\n".join(parts)
     print(table, end="")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,63 @@
+#!/usr/bin/env bash
+# The paper's comparison on the embedded default (Tables 2, 3 and 4, and the gamma sensitivity), after the main job:
+#   bash scripts/reproduce_comparison.sh                 # D=runs/quickstart/sim OUT=runs/comparison
+#   D=/path/to/dataroot OUT=runs/cmp PY=python bash scripts/reproduce_comparison.sh
+# Every step is skipped when its output exists, so a rerun resumes. About 2.5 h on 2 CPU cores, run one by one;
+# the runs of one stage are independent, so on a bigger machine they can run side by side.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+D="${D:-runs/quickstart/sim}"
+OUT="${OUT:-runs/comparison}"
+PY="${PY:-.venv/bin/python}"
+export HF_HUB_OFFLINE=1
+mkdir -p "$OUT"
+
+train() {  # train NAME CONFIG [args...]: one training run, skipped when it finished
+  local name=$1 config=$2; shift 2
+  if [ -f "$OUT/$name/done" ]; then echo "[$name] done"; return; fi
+  local resume=()
+  [ -f "$OUT/$name/last/model.safetensors" ] && resume=(--resume)
+  "$PY" -m training.train --config "$config" --dataroot "$D" --out "$OUT/$name" "${resume[@]}" "$@"
+  touch "$OUT/$name/done"
+}
+
+detection_eval() {  # the devkit's mAP / NDS of a detector run
+  [ -f "$OUT/$1/detection.json" ] || "$PY" -m training.detection_eval --checkpoint "$OUT/$1/model" --dataroot "$D" \
+    --split val --json "$OUT/$1/detection.json"
+}
+
+# Table 4 (and the detector every GBD and +Pre run starts from): with and without image and augmentation
+train det_sim detector_sim.yaml
+train det_sim_noaug detector_sim.yaml --set data.augment=null
+train det_img_sim detector_img_sim.yaml
+train det_img_sim_noaug detector_img_sim.yaml --set data.augment=null
+for det in det_sim det_sim_noaug det_img_sim det_img_sim_noaug; do detection_eval $det; done
+
+# Table 3: the proposal upper bound of the detector GBD uses
+for split in train val; do
+  [ -f "$OUT/ann_$split.json" ] || "$PY" -m training.annotations --dataroot "$D" \
+    --commands "$D/talk2car/${split}_commands.json" --out "$OUT/ann_$split.json"
+  [ -f "$OUT/det_sim/props_$split.json" ] || "$PY" -m training.proposals --checkpoint "$OUT/det_sim/model" \
+    --dataroot "$D" --split $split --out "$OUT/det_sim/props_$split.json"
+  "$PY" -m training.upper_bound --proposals "$OUT/det_sim/props_$split.json" --annotations "$OUT/ann_$split.json" \
+    --json "$OUT/upper_bound_$split.json" | tee "$OUT/upper_bound_$split.txt"
+done
+
+# Table 2: the grounding methods
+train gbd_gru_sim gbd_gru_sim.yaml --init-from "$OUT/det_sim/model"
+train gbd_bert_sim gbd_bert_sim.yaml --init-from "$OUT/det_sim/model"
+train mssg_sim mssg_sim.yaml
+train mssg_img_sim mssg_img_sim.yaml
+train mssg_pre_sim mssg_pre_sim.yaml --init-from "$OUT/det_sim/model"
+train mssg_pre_img_sim mssg_pre_img_sim.yaml --init-from "$OUT/det_sim/model"
+[ -f "$OUT/bench.json" ] || "$PY" -m training.benchmark --configs mssg_sim.yaml gbd_gru_sim.yaml gbd_bert_sim.yaml \
+  mssg_img_sim.yaml --json "$OUT/bench.json"
+"$PY" -m training.compare --benchmark "$OUT/bench.json" --out "$OUT/table.md" \
+  --runs "$OUT"/gbd_gru_sim "$OUT"/gbd_bert_sim "$OUT"/mssg_sim "$OUT"/mssg_img_sim "$OUT"/mssg_pre_sim \
+  "$OUT"/mssg_pre_img_sim \
+  --detectors "$OUT"/det_sim "$OUT"/det_sim_noaug "$OUT"/det_img_sim "$OUT"/det_img_sim_noaug
+
+# gamma sensitivity (Sec. 4.4), on a shorter schedule
+"$PY" -m training.sweep --config mssg_sim.yaml --dataroot "$D" --key model.loss.gamma \
+  --values 0.1 0.2 0.4 0.7 1.0 --max-steps "${GAMMA_STEPS:-1000}" --out "$OUT/gamma"

@@ -18,7 +18,6 @@ would without sweeps) and the devkit's default attribute per class.
 from __future__ import annotations
 
 import argparse
-import copy
 import logging
 import sys
 from pathlib import Path
@@ -35,12 +34,10 @@ from pyquaternion import Quaternion
 from tqdm import tqdm
 
 from models.boxes import to_nuscenes_box
-from training.checkpoint import load_config_of, load_model
 from training.classes import SUPER_CLASSES
-from training.data_setup import build_dataset
 from training.dataset import _global_from_sensor, front_camera_mask
 from training.metrics import write_json
-from training.proposals import detector_of
+from training.proposals import add_detector_data_args, load_detector_and_dataset
 from training.sample import collate
 
 log = logging.getLogger("training.detection_eval")
@@ -158,13 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m training.detection_eval", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True, type=Path, help="detector checkpoint directory (RUN/model)")
-    p.add_argument("--dataroot", required=True, help="nuScenes-format dataroot")
-    p.add_argument("--version", help="table folder (default: the single v1.0-* folder)")
-    p.add_argument("--split", default="val", help="command split whose keyframes are evaluated")
     p.add_argument("--json", type=Path, help="also write the metrics here")
-    p.add_argument("--batch-size", type=int, default=4)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--quiet", action="store_true")
+    add_detector_data_args(p)
     return p
 
 
@@ -172,10 +164,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     args = build_parser().parse_args(argv)
     try:
-        config = copy.deepcopy(load_config_of(args.checkpoint))
-        config.setdefault("data", {}).update(all_boxes=False, unique_keyframes=False)
-        detector = detector_of(load_model(args.checkpoint, device=args.device))
-        dataset = build_dataset(config, args.split, augment=False, dataroot=args.dataroot, version=args.version)
+        detector, dataset = load_detector_and_dataset(args)
     except (FileNotFoundError, ValueError, KeyError) as e:
         log.error("%s", e)
         return 2

@@ -65,18 +65,34 @@ def proposals_for_dataset(detector, dataset, batch_size: int = 4, device: str = 
     return [records[i] for i in indices]
 
 
+def add_detector_data_args(p: argparse.ArgumentParser) -> None:
+    """The detector tools' shared flags (this CLI and training.detection_eval)."""
+    p.add_argument("--dataroot", required=True, help="nuScenes-format dataroot")
+    p.add_argument("--version", help="table folder (default: the single v1.0-* folder)")
+    p.add_argument("--split", default="val", help="command split: DATAROOT/talk2car/<split>_commands.json")
+    p.add_argument("--batch-size", type=int, default=4, help="keyframes per forward pass")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def load_detector_and_dataset(args, commands: Path | None = None):
+    """The checkpoint's detector (a GBD's frozen one) and every command of the split, with the checkpoint's
+    own data settings, no augmentation and no training targets."""
+    config = copy.deepcopy(load_config_of(args.checkpoint))
+    config.setdefault("data", {}).update(all_boxes=False, unique_keyframes=False)
+    detector = detector_of(load_model(args.checkpoint, device=args.device))
+    dataset = build_dataset(config, args.split, commands=commands, augment=False, dataroot=args.dataroot,
+                            version=args.version)
+    return detector, dataset
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m training.proposals", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True, type=Path, help="detector (or GBD) checkpoint directory")
-    p.add_argument("--dataroot", required=True, help="nuScenes-format dataroot")
-    p.add_argument("--version", help="table folder (default: the single v1.0-* folder)")
-    p.add_argument("--split", default="val", help="command split: DATAROOT/talk2car/<split>_commands.json")
-    p.add_argument("--commands", type=Path, help="a command file instead of the split's")
     p.add_argument("--out", required=True, type=Path, help="PROPS.json to write")
-    p.add_argument("--batch-size", type=int, default=4, help="keyframes per forward pass")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--commands", type=Path, help="a command file instead of the split's")
+    add_detector_data_args(p)
     return p
 
 
@@ -84,12 +100,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     args = build_parser().parse_args(argv)
     try:
-        config = copy.deepcopy(load_config_of(args.checkpoint))
-        data_cfg = config.setdefault("data", {})
-        data_cfg.update(all_boxes=False, unique_keyframes=False)  # every command, no targets needed
-        detector = detector_of(load_model(args.checkpoint, device=args.device))
-        dataset = build_dataset(config, args.split, commands=args.commands, augment=False, dataroot=args.dataroot,
-                                version=args.version)
+        detector, dataset = load_detector_and_dataset(args, commands=args.commands)
     except (FileNotFoundError, ValueError, KeyError) as e:
         log.error("%s", e)
         return 2

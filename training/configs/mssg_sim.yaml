@@ -17,6 +17,7 @@ model:
     num_upsample_filters: [64, 64]
   fusion:
     channels: 64
+    bev_coords: true    # x, y, range of each cell before g: "left", "nearest" need absolute position
   wsa:
     num_heads: 4
   head:
@@ -26,3 +27,5 @@ train:
   epochs: 4
   batch_size: 4
   lr: 0.002
+  lr_scale:
+    text_encoder: 0.1   # fine-tune the pretrained BERT layers at lr/10 (BEV AP@A 35.0 vs 19.5 at the full lr)

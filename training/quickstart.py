@@ -53,6 +53,14 @@ def tag_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+def language_line(plain: dict, shuffled: dict) -> str:
+    """How much of BEV AP@A the commands carry: shuffling them among the split's samples must cost >= 50 %."""
+    a, b = plain["bev_ap"]["A"], shuffled["bev_ap"]["A"]
+    kept = 100.0 * b / a if a > 0 else float("nan")
+    return (f"Language ablation: with shuffled commands BEV AP@A falls from {a:.1f} to {b:.1f} "
+            f"({kept:.0f} % kept; the bar is <= 50 %).")
+
+
 def publish_readme_pictures(gallery: Path, drawn: dict, target: Path | None) -> None:
     """Copy one success and one failure case where the README shows them (BEV + CAM_FRONT each)."""
     if target is None or not target.is_dir():
@@ -109,6 +117,7 @@ def main(argv=None) -> int:
     table = "\n\n".join([
         "## MSSG on the embedded default (val)",
         table_markdown([("MSSG", evals["plain"]), ("MSSG, shuffled commands", evals["shuffled"])]),
+        language_line(evals["plain"], evals["shuffled"]),
         "### By tag", tag_markdown(evals["plain"]),
         "timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items() if v),
     ])

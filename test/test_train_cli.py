@@ -28,7 +28,9 @@ def _records(run: Path, kind: str) -> list[dict]:
 
 def test_resume_after_kill_continues_at_the_saved_step(sim_dataroot, tmp_path):
     run = tmp_path / "run"
-    cmd = _train_cmd(sim_dataroot, run, "--max-steps", "12", "--set", "train.save_every_steps=3")
+    # the left half of the frustum only, so that some GT centres fall outside the grid and are counted as skipped
+    cmd = _train_cmd(sim_dataroot, run, "--max-steps", "12", "--set", "train.save_every_steps=3",
+                     "--set", "model.point_encoder.point_cloud_range=[-20.0, 0.0, -5.0, 0.0, 60.0, 3.0]")
     proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     state = run / "last" / "training_state.json"
     deadline = time.time() + 300
@@ -50,6 +52,10 @@ def test_resume_after_kill_continues_at_the_saved_step(sim_dataroot, tmp_path):
     assert resumed[0] > 1, f"--resume restarted from scratch: {steps}"
     if saved_step is not None:
         assert resumed[0] == saved_step + 1
+        records = _records(run, "train")
+        first_run = records[:steps.index(killed_at) + 1]
+        kept = [r for r in first_run if r["step"] <= saved_step] + records[steps.index(killed_at) + 1:]
+        assert records[-1]["num_skipped_total"] == sum(r["num_skipped"] for r in kept) > 0
     assert _records(run, "eval")[-1]["step"] == 12
     model = load_model(run / "model")
     assert sum(p.numel() for p in model.parameters()) > 0

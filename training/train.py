@@ -31,6 +31,9 @@ from training.metrics import evaluate_predictions, format_tables
 from training.sample import collate
 
 log = logging.getLogger("training.train")
+# per-step loss counts summed over the run and logged as KEY_total (GBD: samples without a proposal above the
+# class's Type A threshold; MSSG: GT centres outside the BEV grid)
+COUNTED_LOSS_KEYS = ("num_skipped",)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -199,11 +202,13 @@ def train(args) -> dict:
         config.setdefault("provenance", {})["init_from"] = str(args.init_from)
     optimizer, scheduler = build_optimizer(train_cfg, model, total_steps)
     step, best = 0, -math.inf
+    counted: dict[str, float] = {}
     if args.resume:
         if not (out / "last" / "model.safetensors").is_file():
             raise FileNotFoundError(f"--resume: no checkpoint in {out / 'last'}")
         state = resume_state(out / "last", model, optimizer, scheduler, total_steps)
         step, best = int(state["step"]), float(state.get("best", -math.inf))
+        counted = {k: float(v) for k, v in state.get("counted", {}).items()}
         log.info("resumed from %s at step %d", out / "last", step)
     ddp_model = torch.nn.parallel.DistributedDataParallel(model) if info.enabled else model
     metrics = MetricsLog(out / "metrics.jsonl", info.is_main)
@@ -216,7 +221,7 @@ def train(args) -> dict:
     def save_last() -> None:
         if info.is_main:
             save_training_state(out / "last", model, config, optimizer, scheduler,
-                                {"step": step, "best": best, "total_steps": total_steps})
+                                {"step": step, "best": best, "total_steps": total_steps, "counted": counted})
 
     def evaluate_and_keep_best(epoch: int) -> dict:
         nonlocal best
@@ -252,9 +257,14 @@ def train(args) -> dict:
             optimizer.step()
             scheduler.step()
             step += 1
+            for key in COUNTED_LOSS_KEYS:  # samples the loss skipped on this rank, kept across --resume
+                if key in losses:
+                    counted[key] = counted.get(key, 0.0) + float(losses[key])
             if step % log_every == 0 or step == total_steps:
                 record = {k: dist_utils.all_reduce_mean(float(v.detach()), info, device) for k, v in losses.items()
                           if torch.is_tensor(v) and v.numel() == 1}
+                record.update({f"{k}_total": dist_utils.all_reduce_mean(v, info, device) * info.world_size
+                               for k, v in counted.items()})
                 record.update(type="train", step=step, epoch=epoch, lr=scheduler.get_last_lr()[0],
                               elapsed_s=round(time.time() - t0, 2))
                 metrics.write(record)
@@ -268,6 +278,10 @@ def train(args) -> dict:
         if eval_every and finished_epoch and (epoch + 1) % eval_every == 0 and step < total_steps:
             evaluate_and_keep_best(epoch)
     bar.close()
+    for key, value in counted.items():
+        total = dist_utils.all_reduce_mean(value, info, device) * info.world_size
+        log.info("%d training samples skipped by the loss (%s: GT centre outside the grid, or for GBD no proposal "
+                 "above the class's Type A threshold)", round(total), key)
     save_last()
     result = evaluate_and_keep_best(step // steps_per_epoch)
     if info.is_main:

@@ -31,7 +31,7 @@ def test_lr_scale_gives_the_prefix_its_own_onecycle_peak():
     for _ in range(10):
         optimizer.step()
         scheduler.step()
-        peaks = [max(peak, g["lr"]) for peak, g in zip(peaks, groups)] if _ < 9 else peaks
+        peaks = [max(peak, g["lr"]) for peak, g in zip(peaks, groups)]
     assert peaks[0] == pytest.approx(1e-3, rel=1e-6) and peaks[1] == pytest.approx(5e-5, rel=1e-6)
 
 

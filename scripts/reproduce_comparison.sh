@@ -50,7 +50,7 @@ train gbd_bert_sim gbd_bert_sim.yaml --init-from "$OUT/det_sim/model"
 train mssg_sim mssg_sim.yaml
 train mssg_img_sim mssg_img_sim.yaml
 train mssg_pre_sim mssg_pre_sim.yaml --init-from "$OUT/det_sim/model"
-train mssg_pre_img_sim mssg_pre_img_sim.yaml --init-from "$OUT/det_sim/model"
+train mssg_pre_img_sim mssg_pre_img_sim.yaml --init-from "$OUT/det_img_sim/model"   # image branch pre-trained too
 [ -f "$OUT/bench.json" ] || "$PY" -m training.benchmark --configs mssg_sim.yaml gbd_gru_sim.yaml gbd_bert_sim.yaml \
   mssg_img_sim.yaml --json "$OUT/bench.json"
 "$PY" -m training.compare --benchmark "$OUT/bench.json" --out "$OUT/table.md" \

@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.detector import CenterPointDetector, build_detector
-from models.text_encoders import build_text_encoder
+from models.text_encoders import build_text_encoder, grounding_inputs
 
 MAX_TEMPERATURE = 100.0
 
@@ -120,11 +120,7 @@ class GBD(nn.Module):
         return {"loaded": len(matched), "skipped": len(state) - len(matched), "total_in_model": len(own)}
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
-        points, commands = batch.get("points"), batch.get("commands")
-        if points is None or commands is None:
-            raise KeyError(f"batch needs 'points' and 'commands', got keys {sorted(batch)}")
-        if len(points) != len(commands):
-            raise ValueError(f"batch has {len(points)} point clouds but {len(commands)} commands")
+        _, commands = grounding_inputs(batch)
         with torch.no_grad():
             det = self.detector(batch)
             proposals = self.detector.decode(det)

@@ -30,7 +30,7 @@ from models.fusion import build_fusion
 from models.heads import CenterGridCoder, build_head
 from models.image_lifting import ImageBEVBranch, build_image_branch
 from models.point_encoders import build_point_encoder
-from models.text_encoders import build_text_encoder
+from models.text_encoders import build_text_encoder, grounding_inputs
 from models.wsa import build_wsa
 
 
@@ -54,11 +54,7 @@ class MSSG(nn.Module):
         return self.text_encoder.tokenizer
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
-        points, commands = batch.get("points"), batch.get("commands")
-        if points is None or commands is None:
-            raise KeyError(f"batch needs 'points' and 'commands', got keys {sorted(batch)}")
-        if len(points) != len(commands):
-            raise ValueError(f"batch has {len(points)} point clouds but {len(commands)} commands")
+        points, commands = grounding_inputs(batch)
         bev_maps = [self.bev_backbone(self.point_encoder(points))]
         if self.image_branch is not None:
             bev_maps.append(self.image_branch(batch, bev_maps[0]))

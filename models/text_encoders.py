@@ -28,6 +28,16 @@ def _check_commands(commands) -> list[str]:
     return list(commands)
 
 
+def grounding_inputs(batch: dict) -> tuple[list, list[str]]:
+    """``(points, commands)`` of a grounding batch (MSSG, GBD): one command per point cloud."""
+    points, commands = batch.get("points"), batch.get("commands")
+    if points is None or commands is None:
+        raise KeyError(f"batch needs 'points' and 'commands', got keys {sorted(batch)}")
+    if len(points) != len(commands):
+        raise ValueError(f"batch has {len(points)} point clouds but {len(commands)} commands")
+    return points, commands
+
+
 class BertTextEncoder(nn.Module):
     def __init__(self, bert: nn.Module, tokenizer, num_layers: int = 2, max_length: int = 64):
         super().__init__()

@@ -359,6 +359,15 @@ def save_training_state(out_dir, model: nn.Module, config: dict, optimizer: torc
     return _atomic_directory(Path(out_dir), write)
 
 
+def read_training_extra(state_dir) -> dict:
+    """``extra`` of a training state (step, best, schedule length) without loading any tensor."""
+    state_dir = _check_dir(state_dir)
+    raw = _read_json(state_dir / STATE_JSON)
+    if not isinstance(raw, dict) or not isinstance(raw.get("extra"), dict):
+        raise ValueError(f"{state_dir / STATE_JSON} lacks the extra section")
+    return raw["extra"]
+
+
 def load_training_state(state_dir, model: nn.Module, optimizer: Optional[torch.optim.Optimizer] = None,
                         scheduler=None) -> dict:
     """Restore model weights (and optimizer/scheduler state when given) in place; returns ``extra``."""

@@ -23,7 +23,8 @@ import torch
 from tqdm import tqdm
 
 from training import distributed as dist_utils
-from training.checkpoint import (build_model, load_training_state, save_model, save_training_state)
+from training.checkpoint import (build_model, load_training_state, read_training_extra, save_model,
+                                 save_training_state)
 from training.config import load_config
 from training.data_setup import build_datasets
 from training.inference import predict_dataset
@@ -150,11 +151,10 @@ def init_from(model: torch.nn.Module, model_dir: Path) -> dict:
 def resume_state(state_dir: Path, model, optimizer, scheduler, total_steps: int) -> dict:
     """Restore RUN/last. When the schedule length changed (another --max-steps or epochs), the saved
     scheduler would run past its end, so a fresh schedule of the new length is fast-forwarded instead."""
-    state = load_training_state(state_dir, model, optimizer)
-    saved_total = state.get("total_steps")
-    if saved_total is None or int(saved_total) == total_steps:
-        load_training_state(state_dir, model, optimizer, scheduler)
-    else:
+    saved_total = read_training_extra(state_dir).get("total_steps")
+    same_length = saved_total is None or int(saved_total) == total_steps
+    state = load_training_state(state_dir, model, optimizer, scheduler if same_length else None)
+    if not same_length:
         log.warning("schedule length changed from %d to %d steps: the lr schedule continues on the new length",
                     int(saved_total), total_steps)
         scheduler.last_epoch = int(state["step"])

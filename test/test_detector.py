@@ -5,6 +5,7 @@ import copy
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from models.boxes import bev_iou, from_nuscenes_box
@@ -246,6 +247,33 @@ def test_mssg_pre_takes_point_encoder_and_backbone_from_the_detector(tmp_path):
     shared = [k for k in mssg_state if k.split(".")[0] in ("point_encoder", "bev_backbone")]
     assert shared and all(torch.equal(mssg_state[k], det_state[k]) for k in shared)
     assert stats["loaded"] == len(shared)  # nothing else: the grounding head stays fresh
+
+
+def test_mssg_img_takes_only_the_image_branch_with_init_only(tmp_path):
+    """The paper's MSSG + Img starts from a pre-trained image encoder but a fresh point branch."""
+    from training.train import init_from
+
+    det_cfg, mssg_cfg = load_config("detector_img_sim.yaml"), load_config("mssg_img_sim.yaml")
+    assert det_cfg["model"]["image_encoder"] == mssg_cfg["model"]["image_encoder"]
+    mssg_cfg["model"]["text_encoder"] = {"type": "gru", "embed_dim": 16, "hidden_size": 16}
+    torch.manual_seed(0)
+    detector = build_model(det_cfg)
+    with torch.no_grad():
+        for p in detector.parameters():
+            p.add_(torch.randn_like(p))
+    save_model(detector, det_cfg, tmp_path / "det")
+    torch.manual_seed(1)
+    mssg = build_model(mssg_cfg)
+    fresh = copy.deepcopy(mssg.state_dict())
+    stats = init_from(mssg, tmp_path / "det", only=["image_branch"])
+    det_state, mssg_state = detector.state_dict(), mssg.state_dict()
+    image = [k for k in mssg_state if k.startswith("image_branch.")]
+    assert image and all(torch.equal(mssg_state[k], det_state[k]) for k in image)
+    assert stats["loaded"] == len(image)
+    point = [k for k in mssg_state if k.split(".")[0] in ("point_encoder", "bev_backbone")]
+    assert point and all(torch.equal(mssg_state[k], fresh[k]) for k in point)
+    with pytest.raises(ValueError, match="no tensors under \\['imagebranch'\\]"):
+        init_from(mssg, tmp_path / "det", only=["imagebranch"])
 
 
 # ------------------------------------------------------------------------------------------ CLIs

@@ -77,7 +77,8 @@ def test_torchrun_two_cpu_processes(sim_dataroot, tmp_path):
 
 def test_help_explains_itself():
     out = subprocess.run([sys.executable, "-m", "training.train", "--help"], capture_output=True, text=True, check=True)
-    for flag in ("--config", "--out", "--dataroot", "--version", "--max-steps", "--resume", "--init-from", "--set"):
+    for flag in ("--config", "--out", "--dataroot", "--version", "--max-steps", "--resume", "--init-from", "--init-only",
+                 "--set"):
         assert flag in out.stdout
 
 

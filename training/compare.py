@@ -39,7 +39,11 @@ def method_name(config: dict) -> str | None:
     if kind != "mssg":
         return None
     name = "MSSG"
-    if config.get("provenance", {}).get("init_from"):
+    provenance = config.get("provenance", {})
+    only = provenance.get("init_only")
+    # "Pre" is the paper's detection pre-training of the point branch; a pre-trained image encoder alone is
+    # part of "+Img" (the paper's ResNet-152 is always pre-trained)
+    if provenance.get("init_from") and (not only or any(p.split(".")[0] != "image_branch" for p in only)):
         name += "+Pre"
     if config.get("data", {}).get("load_image"):
         name += "+Img"

@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from RUN/last/ at the step it stopped")
     p.add_argument("--init-from", type=Path, metavar="MODEL_DIR",
                    help="initialise matching weights (same name and shape) from another checkpoint, e.g. a detector")
+    p.add_argument("--init-only", nargs="+", metavar="PREFIX",
+                   help="with --init-from: copy only the tensors under these module prefixes, e.g. image_branch "
+                        "(a detection-pre-trained image encoder without the detector's point branch)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set train.epochs=2 --set model.loss.gamma=0.2")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda when available)")
@@ -130,14 +133,23 @@ def build_optimizer(train_cfg: dict, model: torch.nn.Module, total_steps: int):
     return optimizer, scheduler
 
 
-def init_from(model: torch.nn.Module, model_dir: Path) -> dict:
-    """Copy every tensor whose name and shape match (e.g. point encoder + backbone of a detector)."""
+def init_from(model: torch.nn.Module, model_dir: Path, only=None) -> dict:
+    """Copy every tensor whose name and shape match (e.g. point encoder + backbone of a detector); with
+    ``only``, just those under these prefixes (each must match at least one tensor)."""
     from safetensors.torch import load_file
 
     path = Path(model_dir) / "model.safetensors"
     if not path.is_file():
         raise FileNotFoundError(f"--init-from: {path} does not exist (expected a checkpoint directory)")
     source = load_file(str(path))
+    if only:
+        prefixes = [str(pre).rstrip(".") for pre in only]
+        kept = {k: v for k, v in source.items() if any(k == pre or k.startswith(pre + ".") for pre in prefixes)}
+        empty = [pre for pre in prefixes if not any(k == pre or k.startswith(pre + ".") for k in kept)]
+        if empty:
+            raise ValueError(f"--init-only: {path} has no tensors under {empty} "
+                             f"(its top-level modules: {sorted({k.split('.')[0] for k in source})})")
+        source = kept
     if hasattr(model, "load_pretrained"):  # models that map names themselves (GBD: detector.* <- a detector)
         return model.load_pretrained(source)
     own = model.state_dict()
@@ -197,9 +209,12 @@ def train(args) -> dict:
 
     model = build_model(config).to(device)
     if args.init_from is not None:
-        stats = init_from(model, args.init_from)
-        log.info("initialised from %s: %s", args.init_from, stats)
+        stats = init_from(model, args.init_from, args.init_only)
+        log.info("initialised from %s%s: %s", args.init_from,
+                 f" (only {', '.join(args.init_only)})" if args.init_only else "", stats)
         config.setdefault("provenance", {})["init_from"] = str(args.init_from)
+        if args.init_only:
+            config["provenance"]["init_only"] = list(args.init_only)
     optimizer, scheduler = build_optimizer(train_cfg, model, total_steps)
     step, best = 0, -math.inf
     counted: dict[str, float] = {}
@@ -293,7 +308,10 @@ def train(args) -> dict:
 
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.init_only and args.init_from is None:
+        parser.error("--init-only needs --init-from MODEL_DIR")
     threads = os.environ.get("OMP_NUM_THREADS")
     if threads:
         torch.set_num_threads(int(threads))

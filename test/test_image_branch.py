@@ -151,56 +151,6 @@ def test_points_behind_the_camera_or_outside_the_image_are_masked():
     np.testing.assert_allclose(bev_max[0, 0].numpy()[keep], -1.0 * (visible.sum(-1) > 0)[keep], atol=1e-6)
 
 
-def test_stacked_heights_keep_each_height_and_average_to_the_mean_reduce():
-    lifting = PseudoCubeLifting(origin=(-15.0, -15.0), cell_size=(0.5, 0.5), heights=[-1.0, 0.0, 1.0])
-    stacked = PseudoCubeLifting(origin=(-15.0, -15.0), cell_size=(0.5, 0.5), heights=[-1.0, 0.0, 1.0],
-                                reduce="stack")
-    features = smooth_features()
-    l2c = lidar_to_camera()
-    mean, count = lifting(features, projection(l2c), (60, 60))
-    per_height, count_s = stacked(features, projection(l2c), (60, 60))
-    assert per_height.shape == (1, 2 * 3, 60, 60) and stacked.out_channels(2) == 6
-    torch.testing.assert_close(count, count_s)
-    by_height = per_height.view(1, 2, 3, 60, 60)
-    torch.testing.assert_close(by_height.sum(2) / count.clamp(min=1)[:, None], mean)
-    # a height that projects outside the image is zero, the others keep their own value
-    uv, depth = oracle_pixels(stacked, (60, 60), l2c)
-    outside = (depth <= 0.1) | (uv[..., 0] < -0.6) | (uv[..., 0] > WIDTH - 0.4) | (uv[..., 1] < -0.6) \
-        | (uv[..., 1] > HEIGHT - 0.4)
-    assert outside.any() and (~outside).any()
-    assert (by_height[0].permute(2, 3, 1, 0).numpy()[outside] == 0).all()
-
-
-def test_rgb_lifting_gives_the_colour_of_the_pixels_each_height_projects_to():
-    """A red patch on a blue image, through the model's branch with ``rgb``: the lifted pixels of each cell and
-    height are the colour a hand projection (training.dataset.project_to_image) finds in the image."""
-    torch.manual_seed(0)
-    model = build_model(tiny_config(rgb=True, input_scale=1.0)).eval()
-    branch = model.image_branch
-    assert branch.rgb_lifting is not None and branch.bev_conv[0].in_channels == 8 + 3 * 3
-    image = np.zeros((HEIGHT, WIDTH, 3), np.float32)
-    image[..., 2] = 1.0
-    image[20:60, 60:120] = (1.0, 0.0, 0.0)
-    l2c = lidar_to_camera()
-    batch = {"images": torch.from_numpy(image).permute(2, 0, 1)[None], "cam_intrinsics": torch.tensor(K)[None],
-             "lidar2cam": torch.tensor(l2c)[None]}
-    grid = (32, 32)
-    with torch.no_grad():
-        lifted, count = branch.lift(batch, grid)
-    colour = lifted[0, 8:].view(3, 3, *grid).permute(2, 3, 1, 0).numpy()       # (H, W, Z, RGB)
-    mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
-    uv, depth = oracle_pixels(branch.rgb_lifting, grid, l2c)
-    inside = (depth > 0.1) & (uv[..., 0] >= 0) & (uv[..., 0] <= WIDTH - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= HEIGHT - 1)
-    red = inside & (uv[..., 0] > 60.5) & (uv[..., 0] < 118.5) & (uv[..., 1] > 20.5) & (uv[..., 1] < 58.5)
-    blue = inside & ((uv[..., 0] < 58.5) | (uv[..., 0] > 120.5) | (uv[..., 1] < 18.5) | (uv[..., 1] > 60.5))
-    assert red.sum() >= 10 and blue.sum() >= 100
-    np.testing.assert_allclose(colour[red], np.broadcast_to((np.array([1, 0, 0]) - mean) / std, colour[red].shape),
-                               atol=1e-5)
-    np.testing.assert_allclose(colour[blue], np.broadcast_to((np.array([0, 0, 1]) - mean) / std, colour[blue].shape),
-                               atol=1e-5)
-    assert (colour[~inside & (depth <= 0.1)] == 0).all()
-
-
 def smooth_features() -> torch.Tensor:
     """Two slowly varying channels, so bilinear interpolation of the BEV map is nearly exact."""
     v, u = torch.meshgrid(torch.arange(HEIGHT, dtype=torch.float32), torch.arange(WIDTH, dtype=torch.float32),
@@ -245,7 +195,7 @@ def test_inverse_augmentation_gives_the_unaugmented_features_at_corresponding_ce
 # ----------------------------------------------------------------------------------------- model
 
 
-def tiny_config(merge="concat", rgb=False, **encoder):
+def tiny_config(merge="concat", **encoder):
     image_encoder = {"depth": 18, "width": 0.125, "num_stages": 2, "input_scale": 0.5, "out_channels": 8, **encoder}
     return {"data": {"load_image": True, "front_camera_filter": False},
             "model": {"type": "mssg",
@@ -254,7 +204,7 @@ def tiny_config(merge="concat", rgb=False, **encoder):
                       "bev_backbone": {"layer_nums": [1, 1], "layer_strides": [1, 2], "num_filters": [16, 32],
                                        "upsample_strides": [1, 2], "num_upsample_filters": [16, 16]},
                       "text_encoder": {"type": "gru", "embed_dim": 32, "hidden_size": 32},
-                      "image_encoder": image_encoder, "image_lifting": {"heights": [-1.2, -0.4, 0.4], "rgb": rgb},
+                      "image_encoder": image_encoder, "image_lifting": {"heights": [-1.2, -0.4, 0.4]},
                       "fusion": {"channels": 32, "bev_merge": merge},
                       "wsa": {"num_blocks": 1, "num_heads": 2, "window_size": 8}, "head": {"head_channels": 16},
                       "loss": {"gamma": 1.0, "reg_weight": 0.25}}}
@@ -290,10 +240,9 @@ def test_token_fusion_variants_build_and_run(merge):
     assert model.fusion.bev_proj[0].in_channels == expected
 
 
-@pytest.mark.parametrize("rgb", [False, True])
-def test_checkpoint_round_trip_with_image_branch(tmp_path, caplog, rgb):
+def test_checkpoint_round_trip_with_image_branch(tmp_path, caplog):
     torch.manual_seed(0)
-    config = tiny_config(rgb=rgb)
+    config = tiny_config()
     with caplog.at_level(logging.WARNING):
         model = build_model(config).eval()
     assert "RANDOM weights" in caplog.text

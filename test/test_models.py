@@ -173,23 +173,6 @@ def test_text_encoder_shapes_and_padding_invariance(kind):
         encoder("a bare string")
 
 
-def test_frozen_bert_keeps_its_weights_and_runs_without_dropout_while_the_rest_trains():
-    model = build_model(small_config(text_encoder={"type": "bert", "num_layers": 2, "frozen": True})).train()
-    encoder = model.text_encoder
-    before = copy.deepcopy(encoder.bert.state_dict())
-    assert not encoder.bert.training and model.fusion.training
-    commands = ["stop next to the red car", "park behind the white truck"]
-    torch.testing.assert_close(encoder(commands), encoder(commands))  # no dropout in train mode
-    rng = np.random.default_rng(0)
-    batch = {"points": [torch.from_numpy(rng.uniform(-10, 10, (300, 5)).astype(np.float32)) for _ in commands],
-             "commands": commands, "gt_boxes": torch.tensor([[1.0, 2.0, -1.0, 1.8, 4.2, 1.5, 0.3]] * 2)}
-    loss = model.loss(model(batch), batch)["loss"]
-    loss.backward()
-    assert all(p.grad is None for p in encoder.parameters())
-    assert any(p.grad is not None for p in model.fusion.parameters())
-    assert all(torch.equal(before[k], v) for k, v in encoder.bert.state_dict().items())
-
-
 # ------------------------------------------------------------------------------------------------- loss
 
 

@@ -93,3 +93,19 @@ def test_detector_table_reads_detection_json_and_flags_image_and_augmentation(tm
     assert main(["--detectors", str(mssg)]) == 2  # not a detector run
     (runs[1] / "detection.json").unlink()
     assert main(["--detectors", str(runs[1])]) == 2
+
+
+def test_eval_name_reads_a_held_out_result_and_tag_adds_its_column(tmp_path, capsys):
+    anns = [{"command_token": t, "category": "car", "center": [0.0, 10.0 * i, 0.0], "size": [2.0, 4.0, 1.5],
+             "yaw": 0.0, "tags": tags} for i, (t, tags) in enumerate((("a", ["class", "color"]), ("b", ["class"])))]
+    wrong_a = [{**anns[0], "center": [3.0, 0.0, 0.0]}, dict(anns[1])]   # misses the colour command only
+    run = _run(tmp_path, "img", {"name": "mssg_img_sim", "model": {"type": "mssg"}, "data": {"load_image": True}},
+               [_eval_record(10, 0.0)])                                   # the training eval: all correct
+    (run / "heldout.json").write_text(json.dumps(evaluate_predictions(wrong_a, anns)))
+    assert main(["--runs", str(run), "--eval", "heldout.json", "--tag", "color", "side"]) == 0
+    out = capsys.readouterr().out
+    header, _, row = out.splitlines()[:3]
+    assert "BEV AP@A `color`" in header and "BEV AP@A `side`" in header
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    assert cells[:2] == ["MSSG+Img", "50.0"] and cells[6:8] == ["0.0 (1)", "-"]
+    assert main(["--runs", str(run), "--eval", "nowhere.json"]) == 2

@@ -7,7 +7,9 @@ Each RUN is a ``training.train`` output folder. Its row is named from its config
 ``model.type`` gbd -> GBD-GRU / GBD-BERT by text encoder; mssg -> MSSG, + "+Pre" when it was trained
 ``--init-from`` a checkpoint (``provenance.init_from``), + "+Img" with images (``data.load_image``).
 The APs are the last ``eval`` record of ``RUN/metrics.jsonl`` (the final val evaluation), or
-``RUN/eval.json`` (a ``training.evaluate --json`` result) when the run has no eval record. ms/frame
+``RUN/eval.json`` (a ``training.evaluate --json`` result) when the run has no eval record, or
+``RUN/NAME`` with ``--eval NAME`` (e.g. every run evaluated on a held-out dataroot). ``--tag color``
+adds BEV AP@A on the commands of that tag. ms/frame
 is the ``ms_median`` of the ``--benchmark`` row named like the run's config or its folder.
 Detector runs are not grounding methods and are left out (with a warning).
 
@@ -50,15 +52,24 @@ def method_name(config: dict) -> str | None:
     return name
 
 
-def read_run(run: Path) -> dict:
-    """``{"name", "config_name", "run", "bev_ap", "3d_ap", "num_commands", "step"}`` of one run folder."""
+def read_run(run: Path, eval_name: str | None = None) -> dict:
+    """``{"name", "config_name", "run", "bev_ap", "3d_ap", "by_tag", "num_commands", "step"}`` of one run
+    folder; with ``eval_name``, the APs are ``RUN/eval_name`` (a ``training.evaluate --json`` result)."""
     config_path = run / "config.json"
     if not config_path.is_file():
         raise FileNotFoundError(f"{run} is not a training run: {config_path} is missing")
     config = json.loads(config_path.read_text(encoding="utf-8"))
     result, step = None, None
     metrics = run / "metrics.jsonl"
-    if metrics.is_file():
+    if eval_name is not None:
+        path = run / eval_name
+        if not path.is_file():
+            raise FileNotFoundError(f"{run}: {path} is missing (write it with training.evaluate --checkpoint "
+                                    f"{run}/model ... --json {path})")
+        result = json.loads(path.read_text(encoding="utf-8"))
+        if "bev_ap" not in result or "3d_ap" not in result:
+            raise ValueError(f"{path} lacks bev_ap/3d_ap (not a training.evaluate --json result)")
+    elif metrics.is_file():
         for n, line in enumerate(metrics.read_text(encoding="utf-8").splitlines(), 1):
             if not line.strip():
                 continue
@@ -73,8 +84,8 @@ def read_run(run: Path) -> dict:
     if result is None or "bev_ap" not in result or "3d_ap" not in result:
         raise ValueError(f"{run} has no evaluation: no eval record in {metrics} and no eval.json with bev_ap/3d_ap")
     return {"name": method_name(config), "config_name": config.get("name", run.name), "run": str(run),
-            "bev_ap": result["bev_ap"], "3d_ap": result["3d_ap"], "num_commands": result.get("num_commands"),
-            "step": step}
+            "bev_ap": result["bev_ap"], "3d_ap": result["3d_ap"], "by_tag": result.get("by_tag", {}),
+            "num_commands": result.get("num_commands"), "step": step}
 
 
 def benchmark_ms(bench: dict | None, row: dict) -> float | None:
@@ -86,14 +97,18 @@ def benchmark_ms(bench: dict | None, row: dict) -> float | None:
     return None
 
 
-def format_table(rows: list[dict], bench: dict | None = None) -> str:
-    """Markdown in the layout of the paper's Table 2."""
-    lines = ["| Method | BEV AP@A | BEV AP@B | 3D AP@A | 3D AP@B | ms/frame | run |",
-             "|---|---:|---:|---:|---:|---:|---|"]
+def format_table(rows: list[dict], bench: dict | None = None, tags=()) -> str:
+    """Markdown in the layout of the paper's Table 2, plus BEV AP@A on the commands of each tag in ``tags``."""
+    lines = ["| Method | BEV AP@A | BEV AP@B | 3D AP@A | 3D AP@B | ms/frame | "
+             + "".join(f"BEV AP@A `{t}` | " for t in tags) + "run |",
+             "|---|---:|---:|---:|---:|---:|" + "---:|" * len(tags) + "---|"]
     for r in rows:
         ms = benchmark_ms(bench, r)
+        by_tag = [r["by_tag"].get(t) for t in tags]
         lines.append(f"| {r['name']} | {r['bev_ap']['A']:.1f} | {r['bev_ap']['B']:.1f} | {r['3d_ap']['A']:.1f} | "
-                     f"{r['3d_ap']['B']:.1f} | {'-' if ms is None else f'{ms:.1f}'} | `{r['run']}` |")
+                     f"{r['3d_ap']['B']:.1f} | {'-' if ms is None else f'{ms:.1f}'} | "
+                     + "".join("- | " if e is None else f"{e['bev_ap']['A']:.1f} ({e['count']}) | " for e in by_tag)
+                     + f"`{r['run']}` |")
     counts = sorted({r["num_commands"] for r in rows if r["num_commands"] is not None})
     if counts:
         lines += ["", f"AP in % of {', '.join(map(str, counts))} val commands (IoU > class threshold, Table 1)."]
@@ -143,12 +158,17 @@ def main(argv=None) -> int:
     p.add_argument("--detectors", nargs="+", default=[], type=Path,
                    help="detector run folders holding detection.json: adds Table 4 (image / augmentation ablation)")
     p.add_argument("--benchmark", type=Path, help="training.benchmark --json output, for the ms/frame column")
+    p.add_argument("--eval", dest="eval_name", metavar="NAME",
+                   help="read each run's APs from RUN/NAME, a training.evaluate --json result (e.g. a held-out "
+                        "dataroot's heldout.json), instead of its last training eval record")
+    p.add_argument("--tag", dest="tags", nargs="+", default=[], metavar="TAG",
+                   help="add a BEV AP@A column for the commands of each tag, e.g. color (count in brackets)")
     p.add_argument("--out", type=Path, help="write the markdown table here (it is printed too)")
     args = p.parse_args(argv)
     if not args.runs and not args.detectors:
         p.error("give --runs and/or --detectors")
     try:
-        runs = [read_run(r) for r in args.runs]
+        runs = [read_run(r, args.eval_name) for r in args.runs]
         detectors = [read_detector_run(r) for r in args.detectors]
         bench = json.loads(args.benchmark.read_text(encoding="utf-8")) if args.benchmark else None
     except (FileNotFoundError, ValueError) as e:
@@ -164,7 +184,7 @@ def main(argv=None) -> int:
     for name in sorted({n for n in names if names.count(n) > 1}):
         log.warning("several runs are %s; each gets its own row", name)
     rows.sort(key=lambda r: ROW_ORDER.index(r["name"]) if r["name"] in ROW_ORDER else len(ROW_ORDER))
-    parts = [format_table(rows, bench)] if rows else []
+    parts = [format_table(rows, bench, args.tags)] if rows else []
     if detectors:
         parts.append(format_detector_table(detectors))
     table = "\n".join(parts)

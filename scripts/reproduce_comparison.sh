@@ -53,10 +53,21 @@ train mssg_pre_sim mssg_pre_sim.yaml --init-from "$OUT/det_sim/model"
 train mssg_pre_img_sim mssg_pre_img_sim.yaml --init-from "$OUT/det_img_sim/model"   # image branch pre-trained too
 [ -f "$OUT/bench.json" ] || "$PY" -m training.benchmark --configs mssg_sim.yaml gbd_gru_sim.yaml gbd_bert_sim.yaml \
   mssg_img_sim.yaml --json "$OUT/bench.json"
-"$PY" -m training.compare --benchmark "$OUT/bench.json" --out "$OUT/table.md" \
-  --runs "$OUT"/gbd_gru_sim "$OUT"/gbd_bert_sim "$OUT"/mssg_sim "$OUT"/mssg_img_sim "$OUT"/mssg_pre_sim \
-  "$OUT"/mssg_pre_img_sim \
+GROUNDING=(gbd_gru_sim gbd_bert_sim mssg_sim mssg_img_sim mssg_pre_sim mssg_pre_img_sim)
+"$PY" -m training.compare --benchmark "$OUT/bench.json" --out "$OUT/table.md" --tag color \
+  --runs "${GROUNDING[@]/#/$OUT/}" \
   --detectors "$OUT"/det_sim "$OUT"/det_sim_noaug "$OUT"/det_img_sim "$OUT"/det_img_sim_noaug
+
+# Held-out test: a dataroot of another seed that no run trained or selected its checkpoint on, 2,000 commands.
+# The 400 val commands give about +-2 AP overall and +-4 AP on the colour tag (one standard error).
+[ -f "$OUT/heldout/talk2car/val_commands.json" ] || "$PY" -m training.sim --out "$OUT/heldout" --seed 1 \
+  --train 4 --val 2000 -q
+for run in "${GROUNDING[@]}"; do
+  [ -f "$OUT/$run/heldout.json" ] || "$PY" -m training.evaluate --checkpoint "$OUT/$run/model" \
+    --dataroot "$OUT/heldout" --split val --json "$OUT/$run/heldout.json"
+done
+"$PY" -m training.compare --eval heldout.json --tag color --out "$OUT/table_heldout.md" \
+  --runs "${GROUNDING[@]/#/$OUT/}"
 
 # gamma sensitivity (Sec. 4.4), on a shorter schedule
 "$PY" -m training.sweep --config mssg_sim.yaml --dataroot "$D" --key model.loss.gamma \

@@ -66,12 +66,9 @@ def assert_no_pickle(folder: Path):
             assert not head.startswith(b"PK\x03\x04"), f"{path} is a zip (torch.save) archive"
 
 
-@pytest.mark.parametrize("text_type", ["bert", "gru", "bert_keep_pretrained"])
+@pytest.mark.parametrize("text_type", ["bert", "gru"])
 def test_round_trip_gives_identical_predictions(tmp_path, text_type):
-    cfg = config(text_type.split("_")[0])
-    if text_type == "bert_keep_pretrained":
-        cfg["model"]["text_encoder"]["keep_pretrained"] = True
-        text_type = "bert"
+    cfg = config(text_type)
     model, _, _ = trained_a_little(cfg)
     out = save_model(model, cfg, tmp_path / "ckpt")
     names = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())

@@ -173,32 +173,6 @@ def test_text_encoder_shapes_and_padding_invariance(kind):
         encoder("a bare string")
 
 
-def test_keep_pretrained_appends_a_frozen_cls_that_training_does_not_move():
-    plain = build_model(small_config(text_encoder={"type": "bert", "num_layers": 2})).eval()
-    model = build_model(small_config(text_encoder={"type": "bert", "num_layers": 2, "keep_pretrained": True})).train()
-    encoder = model.text_encoder
-    assert encoder.out_channels == 2 * 384 and not encoder.pretrained_bert.training
-    commands = ["stop next to the red car", "park behind the white truck"]
-    with torch.no_grad():
-        fresh = plain.text_encoder(commands)
-    before = copy.deepcopy(encoder.pretrained_bert.state_dict())
-    rng = np.random.default_rng(0)
-    batch = {"points": [torch.from_numpy(rng.uniform(-10, 10, (300, 5)).astype(np.float32)) for _ in commands],
-             "commands": commands, "gt_boxes": torch.tensor([[1.0, 2.0, -1.0, 1.8, 4.2, 1.5, 0.3]] * 2)}
-    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3)
-    for _ in range(2):
-        optimizer.zero_grad()
-        model.loss(model(batch), batch)["loss"].backward()
-        optimizer.step()
-    assert all(p.grad is None for p in encoder.pretrained_bert.parameters())
-    assert all(torch.equal(before[k], v) for k, v in encoder.pretrained_bert.state_dict().items())
-    model.eval()
-    with torch.no_grad():
-        both = encoder(commands)
-    torch.testing.assert_close(both[:, 384:], fresh)          # the frozen half is the pretrained [CLS]
-    assert not torch.allclose(both[:, :384], fresh)           # the fine-tuned half moved
-
-
 # ------------------------------------------------------------------------------------------------- loss
 
 

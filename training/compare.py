@@ -5,7 +5,8 @@
 
 Each RUN is a ``training.train`` output folder. Its row is named from its config (``RUN/config.json``):
 ``model.type`` gbd -> GBD-GRU / GBD-BERT by text encoder; mssg -> MSSG, + "+Pre" when it was trained
-``--init-from`` a checkpoint (``provenance.init_from``), + "+Img" with images (``data.load_image``).
+``--init-from`` a checkpoint (``provenance.init_from``; not with ``--init-only image_branch``, a pre-trained
+image encoder alone), + "+Img" with images (``data.load_image``).
 The APs are the last ``eval`` record of ``RUN/metrics.jsonl`` (the final val evaluation), or
 ``RUN/eval.json`` (a ``training.evaluate --json`` result) when the run has no eval record, or
 ``RUN/NAME`` with ``--eval NAME`` (e.g. every run evaluated on a held-out dataroot). ``--tag color``

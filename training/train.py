@@ -144,8 +144,12 @@ def init_from(model: torch.nn.Module, model_dir: Path, only=None) -> dict:
     source = load_file(str(path))
     if only:
         prefixes = [str(pre).rstrip(".") for pre in only]
-        kept = {k: v for k, v in source.items() if any(k == pre or k.startswith(pre + ".") for pre in prefixes)}
-        empty = [pre for pre in prefixes if not any(k == pre or k.startswith(pre + ".") for k in kept)]
+
+        def under(key: str, prefix: str) -> bool:
+            return key == prefix or key.startswith(prefix + ".")
+
+        kept = {k: v for k, v in source.items() if any(under(k, pre) for pre in prefixes)}
+        empty = [pre for pre in prefixes if not any(under(k, pre) for k in kept)]
         if empty:
             raise ValueError(f"--init-only: {path} has no tensors under {empty} "
                              f"(its top-level modules: {sorted({k.split('.')[0] for k in source})})")

@@ -1,4 +1,4 @@
-"""Command text -> one global feature vector per command.
+"""Command text -> one global feature vector per command (and, for fusions that need them, per-token features).
 
 Both encoders own the tokenizer and take raw strings, so every caller (train loop, evaluator, ROS
 node) passes text and the tokenisation cannot drift between them. They are built from objects, not
@@ -10,13 +10,22 @@ paths (``models/`` does no file I/O): ``training.checkpoint`` loads the BertMode
 - ``gru``: a Bi-GRU over embeddings of the same tokenizer's ids; the final forward and backward
   states are concatenated. Keys: ``embed_dim`` (256), ``hidden_size`` (256), ``num_layers`` (1),
   ``max_length`` (64).
+
+``forward(commands)`` returns the global vector (B, C); ``encode(commands)`` returns :class:`TextFeatures`
+with it the per-token features (B, T, C) and their validity mask (B, T), for word-level fusion.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import torch
 from torch import nn
+
+
+class TextFeatures(NamedTuple):
+    pooled: torch.Tensor   # (B, C): [CLS] (bert) or the final Bi-GRU states (gru)
+    tokens: torch.Tensor   # (B, T, C): every token's feature, padded
+    mask: torch.Tensor     # (B, T) bool: True for real tokens, False for padding
 
 
 def _check_commands(commands) -> list[str]:
@@ -55,12 +64,16 @@ class BertTextEncoder(nn.Module):
         self.max_length = int(max_length)
         self.out_channels = int(bert.config.hidden_size)
 
-    def forward(self, commands: Sequence[str]) -> torch.Tensor:
+    def encode(self, commands: Sequence[str]) -> TextFeatures:
         tokens = self.tokenizer(_check_commands(commands), padding=True, truncation=True, max_length=self.max_length,
                                 return_tensors="pt")
         device = self.bert.embeddings.word_embeddings.weight.device
         tokens = {k: v.to(device) for k, v in tokens.items()}
-        return self.bert(**tokens).last_hidden_state[:, 0]
+        hidden = self.bert(**tokens).last_hidden_state
+        return TextFeatures(hidden[:, 0], hidden, tokens["attention_mask"].bool())
+
+    def forward(self, commands: Sequence[str]) -> torch.Tensor:
+        return self.encode(commands).pooled
 
 
 class GRUTextEncoder(nn.Module):
@@ -73,7 +86,7 @@ class GRUTextEncoder(nn.Module):
         self.gru = nn.GRU(embed_dim, hidden_size, num_layers=num_layers, batch_first=True, bidirectional=True)
         self.out_channels = 2 * int(hidden_size)
 
-    def forward(self, commands: Sequence[str]) -> torch.Tensor:
+    def encode(self, commands: Sequence[str]) -> TextFeatures:
         tokens = self.tokenizer(_check_commands(commands), padding=True, truncation=True, max_length=self.max_length,
                                 return_tensors="pt")
         device = self.embedding.weight.device
@@ -81,8 +94,12 @@ class GRUTextEncoder(nn.Module):
         lengths = tokens["attention_mask"].sum(1).clamp(min=1)  # CPU, as pack_padded_sequence wants
         packed = nn.utils.rnn.pack_padded_sequence(self.embedding(ids), lengths, batch_first=True,
                                                    enforce_sorted=False)
-        _, h_n = self.gru(packed)  # (num_layers * 2, B, H)
-        return torch.cat([h_n[-2], h_n[-1]], dim=1)
+        outputs, h_n = self.gru(packed)  # h_n: (num_layers * 2, B, H)
+        outputs, _ = nn.utils.rnn.pad_packed_sequence(outputs, batch_first=True, total_length=ids.shape[1])
+        return TextFeatures(torch.cat([h_n[-2], h_n[-1]], dim=1), outputs, tokens["attention_mask"].to(device).bool())
+
+    def forward(self, commands: Sequence[str]) -> torch.Tensor:
+        return self.encode(commands).pooled
 
 
 def build_text_encoder(cfg: dict, tokenizer, bert: nn.Module | None = None) -> nn.Module:

@@ -90,29 +90,38 @@ class ResNetImageEncoder(nn.Module):
     def resized_size(self, height: int, width: int) -> tuple[int, int]:
         return max(1, int(round(height * self.input_scale))), max(1, int(round(width * self.input_scale)))
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
+    def normalized_input(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) RGB in [0, 1] -> the resized, ImageNet-normalised image the ResNet sees."""
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"images must be (B, 3, H, W) RGB in [0, 1], got {tuple(images.shape)}")
         x = images.float()
         if self.input_scale != 1.0:
             x = F.interpolate(x, size=self.resized_size(*x.shape[-2:]), mode="bilinear", align_corners=False,
                               antialias=self.input_scale < 1.0)
-        x = (x - self.mean) / self.std
+        return (x - self.mean) / self.std
+
+    def encode(self, normalized: torch.Tensor) -> torch.Tensor:
+        """The output of :meth:`normalized_input` -> features."""
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
-            x = self.resnet(pixel_values=x).last_hidden_state
+            x = self.resnet(pixel_values=normalized).last_hidden_state
         return self.neck(x)
 
-    def feature_intrinsics(self, intrinsics: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.encode(self.normalized_input(images))
+
+    def feature_intrinsics(self, intrinsics: torch.Tensor, image_size: tuple[int, int], stride=None) -> torch.Tensor:
         """(B, 3, 3) pinhole matrices of the input image -> those of the feature map (pixel centres at integers).
 
         The resize maps ``u`` to ``(u + 0.5) * r - 0.5`` (``align_corners=False``, ``r`` = resized / original
-        size per axis); the encoder then maps resized ``u'`` to ``u' / stride``.
+        size per axis); the encoder then maps resized ``u'`` to ``u' / stride``. ``stride=1`` gives the
+        resized image's own pixels.
         """
+        stride = self.stride if stride is None else stride
         height, width = image_size
         new_h, new_w = self.resized_size(height, width)
         rx, ry = new_w / width, new_h / height
-        a = intrinsics.new_tensor([[rx / self.stride, 0.0, (0.5 * rx - 0.5) / self.stride],
-                                   [0.0, ry / self.stride, (0.5 * ry - 0.5) / self.stride],
+        a = intrinsics.new_tensor([[rx / stride, 0.0, (0.5 * rx - 0.5) / stride],
+                                   [0.0, ry / stride, (0.5 * ry - 0.5) / stride],
                                    [0.0, 0.0, 1.0]])
         return a @ intrinsics
 

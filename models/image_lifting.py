@@ -7,10 +7,18 @@ augmentation). Features are sampled bilinearly (``grid_sample``), points behind 
 image are masked, and the heights are reduced (mean over the valid ones, or max). Cell ``(r, c)`` of the
 result is cell ``(r, c)`` of the point BEV map: same origin, cell size and shape (``model.coder``).
 
+Optionally (``rgb``) the resized image's own pixels are lifted too, one RGB triple per height: a
+randomly initialised ResNet has to learn colour from the grounding loss alone, and in 2,000 steps it does
+not (MSSG + Img gained nothing on colour commands), while the pixels carry it from the first step. This is
+PointPainting with raw colour, next to the learned features rather than instead of them.
+
 Keys (``model.image_lifting``):
 - ``heights`` ([-1.6, -1.0, -0.4, 0.2, 0.8]): pseudo point z in the LiDAR frame, m (nuScenes LIDAR_TOP
   sits ~1.8 m above the road, so these span ~0.2-2.6 m above ground).
-- ``reduce`` ("mean"): "mean" over the valid heights, or "max".
+- ``reduce`` ("mean"): "mean" over the valid heights, "max", or "stack" (every height its own channels,
+  ``C * len(heights)`` of them; masked heights are zero).
+- ``rgb`` (false): also lift the encoder's resized, normalised input image, stacked per height
+  (``3 * len(heights)`` more channels into the 3x3 conv).
 - ``min_depth`` (0.1): points closer to the camera plane than this (m), or behind it, are masked.
 - ``out_channels`` (the encoder's): width of the 3x3 conv + BN + ReLU on the lifted map; with
   ``model.fusion.bev_merge`` add/multiply it is forced to the point BEV map's width.
@@ -18,7 +26,7 @@ Keys (``model.image_lifting``):
 from __future__ import annotations
 
 import logging
-from typing import Sequence
+from typing import Optional, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -33,6 +41,8 @@ DEFAULT_HEIGHTS = (-1.6, -1.0, -0.4, 0.2, 0.8)
 class PseudoCubeLifting(nn.Module):
     """(B, C, Hf, Wf) features + (B, 3, 4) projections -> (B, C, H, W) BEV map and (B, H, W) valid-height counts.
 
+    With ``reduce="stack"`` the map is (B, C * Z, H, W), channel ``c * Z + z`` = channel c at height z.
+
     ``projection`` maps homogeneous points of the BEV grid's frame to feature-map pixels ``(u, v)``
     (pixel centres at integers, the map covering ``[-0.5, Wf - 0.5] x [-0.5, Hf - 0.5]``) and depth.
     """
@@ -40,8 +50,8 @@ class PseudoCubeLifting(nn.Module):
     def __init__(self, origin: Sequence[float], cell_size: Sequence[float], heights: Sequence[float] = DEFAULT_HEIGHTS,
                  reduce: str = "mean", min_depth: float = 0.1):
         super().__init__()
-        if reduce not in ("mean", "max"):
-            raise ValueError(f"model.image_lifting.reduce must be 'mean' or 'max', got {reduce!r}")
+        if reduce not in ("mean", "max", "stack"):
+            raise ValueError(f"model.image_lifting.reduce must be 'mean', 'max' or 'stack', got {reduce!r}")
         heights = [float(h) for h in heights]
         if not heights:
             raise ValueError("model.image_lifting.heights must list at least one height (m)")
@@ -59,6 +69,13 @@ class PseudoCubeLifting(nn.Module):
         z = self.heights.numel()
         return torch.stack([xs.view(1, w, 1).expand(h, w, z), ys.view(h, 1, 1).expand(h, w, z),
                             self.heights.view(1, 1, z).expand(h, w, z)], dim=-1)
+
+    @property
+    def num_heights(self) -> int:
+        return self.heights.numel()
+
+    def out_channels(self, in_channels: int) -> int:
+        return in_channels * self.num_heights if self.reduce == "stack" else in_channels
 
     def forward(self, features: torch.Tensor, projection: torch.Tensor,
                 grid_shape: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -80,6 +97,9 @@ class PseudoCubeLifting(nn.Module):
                                 padding_mode="border", align_corners=False)                 # (B, C, H*W, Z)
         valid = inside.view(b, 1, h * w, z)
         count = valid.sum(dim=-1)                                                             # (B, 1, H*W)
+        if self.reduce == "stack":
+            stacked = (sampled * valid).view(b, c, h, w, z).permute(0, 1, 4, 2, 3)
+            return stacked.reshape(b, c * z, h, w), count.view(b, h, w)
         if self.reduce == "mean":
             bev = (sampled * valid).sum(dim=-1) / count.clamp(min=1)
         else:
@@ -89,13 +109,19 @@ class PseudoCubeLifting(nn.Module):
 
 
 class ImageBEVBranch(nn.Module):
-    """Batch images -> image BEV map on the point grid (``F_i`` then the pseudo-cube lifting)."""
+    """Batch images -> image BEV map on the point grid (``F_i`` then the pseudo-cube lifting).
 
-    def __init__(self, encoder: ResNetImageEncoder, lifting: PseudoCubeLifting, out_channels: int):
+    ``rgb_lifting`` (optional) lifts the encoder's input pixels as well, concatenated before ``bev_conv``.
+    """
+
+    def __init__(self, encoder: ResNetImageEncoder, lifting: PseudoCubeLifting, out_channels: int,
+                 rgb_lifting: Optional[PseudoCubeLifting] = None):
         super().__init__()
         self.encoder = encoder
         self.lifting = lifting
-        self.bev_conv = nn.Sequential(nn.Conv2d(encoder.out_channels, out_channels, 3, padding=1, bias=False),
+        self.rgb_lifting = rgb_lifting
+        lifted = lifting.out_channels(encoder.out_channels) + (0 if rgb_lifting is None else rgb_lifting.out_channels(3))
+        self.bev_conv = nn.Sequential(nn.Conv2d(lifted, out_channels, 3, padding=1, bias=False),
                                       nn.BatchNorm2d(out_channels, eps=1e-3), nn.ReLU())
         self.out_channels = int(out_channels)
         self._warned_no_image = False
@@ -108,19 +134,27 @@ class ImageBEVBranch(nn.Module):
         return (feature_intrinsics.to(lidar2cam) @ cam_from_aug[:, :3, :]).float()
 
     def lift(self, batch: dict, grid_shape: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
-        """The lifted encoder features before ``bev_conv`` and the valid-height counts."""
+        """The lifted encoder features (and pixels, with ``rgb_lifting``) before ``bev_conv``, and the
+        valid-height counts."""
         for key in ("cam_intrinsics", "lidar2cam"):
             if key not in batch:
                 raise KeyError(f"the image branch needs batch[{key!r}] with batch['images'] (training.sample.collate "
                                "adds it when samples carry an image)")
         images = batch["images"]
         device = images.device
-        features = self.encoder(images)
-        intrinsics = self.encoder.feature_intrinsics(batch["cam_intrinsics"].to(device).float(),
-                                                     tuple(images.shape[-2:]))
+        pixels = self.encoder.normalized_input(images)
+        features = self.encoder.encode(pixels)
+        image_intrinsics = batch["cam_intrinsics"].to(device).float()
+        lidar2cam = batch["lidar2cam"].to(device)
         aug = batch.get("aug")
-        projection = self.projection(intrinsics, batch["lidar2cam"].to(device), None if aug is None else aug.to(device))
-        return self.lifting(features, projection, grid_shape)
+        aug = None if aug is None else aug.to(device)
+        intrinsics = self.encoder.feature_intrinsics(image_intrinsics, tuple(images.shape[-2:]))
+        lifted, count = self.lifting(features, self.projection(intrinsics, lidar2cam, aug), grid_shape)
+        if self.rgb_lifting is not None:
+            pixel_intrinsics = self.encoder.feature_intrinsics(image_intrinsics, tuple(images.shape[-2:]), stride=1)
+            colour, _ = self.rgb_lifting(pixels, self.projection(pixel_intrinsics, lidar2cam, aug), grid_shape)
+            lifted = torch.cat([lifted, colour.to(lifted.dtype)], dim=1)
+        return lifted, count
 
     def forward(self, batch: dict, point_bev: torch.Tensor) -> torch.Tensor:
         b, _, h, w = point_bev.shape
@@ -143,8 +177,13 @@ def build_image_branch(encoder_cfg: dict, lifting_cfg: dict, origin: Sequence[fl
     cfg = dict(lifting_cfg or {})
     width = cfg.pop("out_channels", encoder.out_channels) if out_channels is None else out_channels
     cfg.pop("out_channels", None)
+    rgb = bool(cfg.pop("rgb", False))
     try:
         lifting = PseudoCubeLifting(origin, cell_size, **cfg)
     except TypeError as e:
         raise ValueError(f"model.image_lifting: {e}") from None
-    return ImageBEVBranch(encoder, lifting, int(width))
+    rgb_lifting = None
+    if rgb:
+        rgb_lifting = PseudoCubeLifting(origin, cell_size, heights=lifting.heights.tolist(), reduce="stack",
+                                        min_depth=lifting.min_depth)
+    return ImageBEVBranch(encoder, lifting, int(width), rgb_lifting)

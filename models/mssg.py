@@ -17,6 +17,10 @@ With a ``model.image_encoder`` section the model has an image branch (MSSG + Img
 ``models.image_lifting``): it reads ``images``, ``cam_intrinsics``, ``lidar2cam`` and ``aug`` from the batch
 and appends its BEV map to the list passed to the fusion; a batch without ``images`` gets a zero image BEV
 map (logged once). Without the section those keys are accepted and unused.
+
+With a ``model.attributes`` section (needs the image branch, ``models.attributes``) the image BEV map and the
+command's token features also give every cell an attribute score ("red" against the cell's colour), added
+to the heatmap logit; ``loss`` then gets the commands' attribute labels.
 """
 from __future__ import annotations
 
@@ -25,6 +29,7 @@ from typing import Optional
 import torch
 from torch import nn
 
+from models.attributes import AttributeGrounding, build_attributes
 from models.bev_backbone import build_bev_backbone
 from models.fusion import build_fusion
 from models.heads import CenterGridCoder, build_head
@@ -37,7 +42,7 @@ from models.wsa import build_wsa
 class MSSG(nn.Module):
     def __init__(self, point_encoder: nn.Module, bev_backbone: nn.Module, text_encoder: nn.Module, fusion: nn.Module,
                  wsa: nn.Module, head: nn.Module, coder: CenterGridCoder, criterion: Optional[nn.Module] = None,
-                 image_branch: Optional[ImageBEVBranch] = None):
+                 image_branch: Optional[ImageBEVBranch] = None, attributes: Optional[AttributeGrounding] = None):
         super().__init__()
         self.point_encoder = point_encoder
         self.bev_backbone = bev_backbone
@@ -47,6 +52,7 @@ class MSSG(nn.Module):
         self.head = head
         self.coder = coder
         self.image_branch = image_branch
+        self.attributes = attributes
         self.criterion = criterion
 
     @property
@@ -58,9 +64,14 @@ class MSSG(nn.Module):
         bev_maps = [self.bev_backbone(self.point_encoder(points))]
         if self.image_branch is not None:
             bev_maps.append(self.image_branch(batch, bev_maps[0]))
-        text = self.text_encoder(commands)
-        x = self.wsa(self.fusion(bev_maps, text))
-        return self.head(x)
+        if self.attributes is None:
+            return self.head(self.wsa(self.fusion(bev_maps, self.text_encoder(commands))))
+        text = self.text_encoder.encode(commands)
+        outputs = self.head(self.wsa(self.fusion(bev_maps, text.pooled)))
+        attributes = self.attributes(bev_maps[-1], text.tokens, text.mask)
+        outputs["heatmap"] = outputs["heatmap"] + attributes.pop("attr_score").to(outputs["heatmap"].dtype)
+        outputs.update(attributes)
+        return outputs
 
     def loss(self, outputs: dict[str, torch.Tensor], batch: dict) -> dict[str, torch.Tensor]:
         if self.criterion is None:
@@ -69,7 +80,10 @@ class MSSG(nn.Module):
         if "gt_boxes" not in batch:
             raise KeyError("loss needs batch['gt_boxes'] (B, 7); collate adds it when every sample has a box")
         gt = batch["gt_boxes"].to(outputs["heatmap"].device)
-        return self.criterion(outputs, gt, self.coder)
+        if self.attributes is None:
+            return self.criterion(outputs, gt, self.coder)
+        labels = self.attributes.vocabulary.labels(batch["commands"]).to(gt.device)
+        return self.criterion(outputs, gt, self.coder, attribute_labels=labels)
 
     @torch.no_grad()
     def predict(self, batch: dict) -> dict[str, torch.Tensor]:
@@ -100,6 +114,9 @@ def build_mssg(model_cfg: dict, tokenizer, bert: Optional[nn.Module] = None,
                                           coder.cell_size, bev_backbone.out_channels if same_width else None)
         bev_channels.append(image_branch.out_channels)
     fusion = build_fusion(fusion_cfg, bev_channels, text_encoder.out_channels, grid=(coder.origin, coder.cell_size))
+    attributes = build_attributes(model_cfg.get("attributes"), None if image_branch is None else
+                                  image_branch.out_channels, text_encoder.out_channels)
     wsa = build_wsa(model_cfg.get("wsa", {}), fusion.out_channels)
     head = build_head(model_cfg.get("head", {}), fusion.out_channels)
-    return MSSG(point_encoder, bev_backbone, text_encoder, fusion, wsa, head, coder, criterion, image_branch)
+    return MSSG(point_encoder, bev_backbone, text_encoder, fusion, wsa, head, coder, criterion, image_branch,
+                attributes)

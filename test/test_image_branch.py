@@ -1,6 +1,7 @@
 """MSSG + Img: the ResNet image encoder, the pseudo-cube lifting into the point BEV grid (against hand
 projections with training.dataset's own projection code), inverse augmentation, token fusion,
-checkpoints with an image branch, gradients/learning, and the grounder core feeding images."""
+checkpoints with an image branch, gradients/learning, the grounder core feeding images, and attribute
+grounding (models.attributes: weak colour labels from the command, the cell score, learning)."""
 from __future__ import annotations
 
 import copy
@@ -13,6 +14,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from models.attributes import AttributeGrounding, AttributeVocabulary
 from models.image_encoder import RESNET_DEPTHS, ResNetImageEncoder, resnet_config
 from models.image_lifting import ImageBEVBranch, PseudoCubeLifting
 from training.checkpoint import build_model, load_model, save_model
@@ -151,6 +153,56 @@ def test_points_behind_the_camera_or_outside_the_image_are_masked():
     np.testing.assert_allclose(bev_max[0, 0].numpy()[keep], -1.0 * (visible.sum(-1) > 0)[keep], atol=1e-6)
 
 
+def test_stacked_heights_keep_each_height_and_average_to_the_mean_reduce():
+    lifting = PseudoCubeLifting(origin=(-15.0, -15.0), cell_size=(0.5, 0.5), heights=[-1.0, 0.0, 1.0])
+    stacked = PseudoCubeLifting(origin=(-15.0, -15.0), cell_size=(0.5, 0.5), heights=[-1.0, 0.0, 1.0],
+                                reduce="stack")
+    features = smooth_features()
+    l2c = lidar_to_camera()
+    mean, count = lifting(features, projection(l2c), (60, 60))
+    per_height, count_s = stacked(features, projection(l2c), (60, 60))
+    assert per_height.shape == (1, 2 * 3, 60, 60) and stacked.out_channels(2) == 6
+    torch.testing.assert_close(count, count_s)
+    by_height = per_height.view(1, 2, 3, 60, 60)
+    torch.testing.assert_close(by_height.sum(2) / count.clamp(min=1)[:, None], mean)
+    # a height that projects outside the image is zero, the others keep their own value
+    uv, depth = oracle_pixels(stacked, (60, 60), l2c)
+    outside = (depth <= 0.1) | (uv[..., 0] < -0.6) | (uv[..., 0] > WIDTH - 0.4) | (uv[..., 1] < -0.6) \
+        | (uv[..., 1] > HEIGHT - 0.4)
+    assert outside.any() and (~outside).any()
+    assert (by_height[0].permute(2, 3, 1, 0).numpy()[outside] == 0).all()
+
+
+def test_rgb_lifting_gives_the_colour_of_the_pixels_each_height_projects_to():
+    """A red patch on a blue image, through the model's branch with ``rgb``: the lifted pixels of each cell and
+    height are the colour a hand projection (training.dataset.project_to_image) finds in the image."""
+    torch.manual_seed(0)
+    model = build_model(tiny_config(rgb=True, input_scale=1.0)).eval()
+    branch = model.image_branch
+    assert branch.rgb_lifting is not None and branch.bev_conv[0].in_channels == 8 + 3 * 3
+    image = np.zeros((HEIGHT, WIDTH, 3), np.float32)
+    image[..., 2] = 1.0
+    image[20:60, 60:120] = (1.0, 0.0, 0.0)
+    l2c = lidar_to_camera()
+    batch = {"images": torch.from_numpy(image).permute(2, 0, 1)[None], "cam_intrinsics": torch.tensor(K)[None],
+             "lidar2cam": torch.tensor(l2c)[None]}
+    grid = (32, 32)
+    with torch.no_grad():
+        lifted, count = branch.lift(batch, grid)
+    colour = lifted[0, 8:].view(3, 3, *grid).permute(2, 3, 1, 0).numpy()       # (H, W, Z, RGB)
+    mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
+    uv, depth = oracle_pixels(branch.rgb_lifting, grid, l2c)
+    inside = (depth > 0.1) & (uv[..., 0] >= 0) & (uv[..., 0] <= WIDTH - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= HEIGHT - 1)
+    red = inside & (uv[..., 0] > 60.5) & (uv[..., 0] < 118.5) & (uv[..., 1] > 20.5) & (uv[..., 1] < 58.5)
+    blue = inside & ((uv[..., 0] < 58.5) | (uv[..., 0] > 120.5) | (uv[..., 1] < 18.5) | (uv[..., 1] > 60.5))
+    assert red.sum() >= 10 and blue.sum() >= 100
+    np.testing.assert_allclose(colour[red], np.broadcast_to((np.array([1, 0, 0]) - mean) / std, colour[red].shape),
+                               atol=1e-5)
+    np.testing.assert_allclose(colour[blue], np.broadcast_to((np.array([0, 0, 1]) - mean) / std, colour[blue].shape),
+                               atol=1e-5)
+    assert (colour[~inside & (depth <= 0.1)] == 0).all()
+
+
 def smooth_features() -> torch.Tensor:
     """Two slowly varying channels, so bilinear interpolation of the BEV map is nearly exact."""
     v, u = torch.meshgrid(torch.arange(HEIGHT, dtype=torch.float32), torch.arange(WIDTH, dtype=torch.float32),
@@ -195,7 +247,7 @@ def test_inverse_augmentation_gives_the_unaugmented_features_at_corresponding_ce
 # ----------------------------------------------------------------------------------------- model
 
 
-def tiny_config(merge="concat", **encoder):
+def tiny_config(merge="concat", rgb=False, **encoder):
     image_encoder = {"depth": 18, "width": 0.125, "num_stages": 2, "input_scale": 0.5, "out_channels": 8, **encoder}
     return {"data": {"load_image": True, "front_camera_filter": False},
             "model": {"type": "mssg",
@@ -204,7 +256,7 @@ def tiny_config(merge="concat", **encoder):
                       "bev_backbone": {"layer_nums": [1, 1], "layer_strides": [1, 2], "num_filters": [16, 32],
                                        "upsample_strides": [1, 2], "num_upsample_filters": [16, 16]},
                       "text_encoder": {"type": "gru", "embed_dim": 32, "hidden_size": 32},
-                      "image_encoder": image_encoder, "image_lifting": {"heights": [-1.2, -0.4, 0.4]},
+                      "image_encoder": image_encoder, "image_lifting": {"heights": [-1.2, -0.4, 0.4], "rgb": rgb},
                       "fusion": {"channels": 32, "bev_merge": merge},
                       "wsa": {"num_blocks": 1, "num_heads": 2, "window_size": 8}, "head": {"head_channels": 16},
                       "loss": {"gamma": 1.0, "reg_weight": 0.25}}}
@@ -240,9 +292,10 @@ def test_token_fusion_variants_build_and_run(merge):
     assert model.fusion.bev_proj[0].in_channels == expected
 
 
-def test_checkpoint_round_trip_with_image_branch(tmp_path, caplog):
+@pytest.mark.parametrize("rgb", [False, True])
+def test_checkpoint_round_trip_with_image_branch(tmp_path, caplog, rgb):
     torch.manual_seed(0)
-    config = tiny_config()
+    config = tiny_config(rgb=rgb)
     with caplog.at_level(logging.WARNING):
         model = build_model(config).eval()
     assert "RANDOM weights" in caplog.text
@@ -316,14 +369,15 @@ def test_image_branch_gets_gradients_and_learns_what_only_the_image_tells():
 # ----------------------------------------------------------------------------------------- grounder core
 
 
-def test_grounder_core_feeds_the_nearest_image_or_zeros(caplog):
+@pytest.mark.parametrize("attributes", [False, True])
+def test_grounder_core_feeds_the_nearest_image_or_zeros(caplog, attributes):
     from lidar_grounding_ros import messages
     from lidar_grounding_ros.core import GrounderCore, GrounderParams
     from lidar_grounding_ros.pointcloud2 import array_to_cloud
 
     types = messages.rosbags_types()
     torch.manual_seed(0)
-    config = tiny_config()
+    config = attribute_config() if attributes else tiny_config()
     model = build_model(config).eval()
     sample = scene(np.random.default_rng(0), 1)
     stamp = 1_000_000_000
@@ -347,3 +401,107 @@ def test_grounder_core_feeds_the_nearest_image_or_zeros(caplog):
     np.testing.assert_allclose(seen.box, offline["boxes"][0].numpy(), rtol=1e-5, atol=1e-5)
     assert seen.score == pytest.approx(float(offline["scores"][0]), rel=1e-5)
     assert json.dumps(seen.box.tolist()) != json.dumps(blind.box.tolist()) or seen.score != blind.score
+
+
+# ----------------------------------------------------------------------------------------- attributes
+
+
+WORDS = ["red", "blue", "grey|gray"]
+
+
+def test_vocabulary_takes_the_first_attribute_word_with_synonyms_and_word_boundaries():
+    vocab = AttributeVocabulary(WORDS)
+    assert len(vocab) == 3
+    assert vocab.labels(["Follow the RED car behind the blue van.", "the gray one", "the Grey bus",
+                         "redirect to the bluebird", "park here"]).tolist() == [0, 2, 2, 3, 3]
+    with pytest.raises(ValueError, match="non-empty list"):
+        AttributeVocabulary("red")
+    with pytest.raises(ValueError, match="empty word"):
+        AttributeVocabulary(["red", "grey|"])
+
+
+def test_score_is_the_log_probability_of_the_named_attribute_and_zero_without_one():
+    torch.manual_seed(0)
+    module = AttributeGrounding(5, 6, WORDS, hidden=4, scale=2.0).eval()
+    image, tokens = torch.randn(2, 5, 3, 4), torch.randn(2, 4, 6)
+    mask = torch.tensor([[1, 1, 1, 0], [1, 1, 1, 1]], dtype=torch.bool)
+    with torch.no_grad():
+        module.text_head.weight.zero_()
+        module.text_head.bias.copy_(torch.tensor([30.0, 0.0, 0.0, 0.0]))  # every command says "red"
+        out = module(image, tokens, mask)
+        log_p = torch.log_softmax(module.image_head(image), dim=1)
+    assert out["attr_cell_logits"].shape == (2, 3, 3, 4) and out["attr_text_logits"].shape == (2, 4)
+    torch.testing.assert_close(out["attr_score"][:, 0], 2.0 * log_p[:, 0], atol=1e-5, rtol=1e-5)
+    with torch.no_grad():
+        module.text_head.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 30.0]))  # "none"
+        assert module(image, tokens, mask)["attr_score"].abs().max() < 1e-6
+    # padding may hold anything
+    garbage = tokens.clone()
+    garbage[0, 3] = 1e4
+    with torch.no_grad():
+        torch.testing.assert_close(module(image, garbage, mask)["attr_text_logits"],
+                                   module(image, tokens, mask)["attr_text_logits"])
+
+
+def attribute_config() -> dict:
+    config = tiny_config(rgb=True)
+    config["model"]["attributes"] = {"words": WORDS, "hidden": 16}
+    return config
+
+
+COLOURS = {"red": (200, 30, 30), "blue": (30, 40, 200)}
+
+
+def two_colour_scene(rng, red_left: bool, say: str) -> GroundingSample:
+    """Two identical objects, one red and one blue in the image; the command names the colour of one."""
+    centres = [(-3.0, 8.0, -1.0), (3.0, 8.0, -1.0)]
+    points = np.concatenate([object_points(rng, c) for c in centres])
+    l2c = lidar_to_camera(yaw=0.0, translation=(0.0, 0.0, 0.0))
+    image = np.full((HEIGHT, WIDTH, 3), 90, np.uint8)
+    colours = ["red", "blue"] if red_left else ["blue", "red"]
+    for centre, colour in zip(centres, colours):
+        (u, v), = np.round(project_to_image(np.array([centre]), l2c, K)[0]).astype(int)
+        image[max(v - 14, 0):v + 14, max(u - 12, 0):u + 12] = COLOURS[colour]
+    target = centres[colours.index(say)]
+    box = np.array([*target, 1.0, 1.0, 1.0, 0.0], np.float32)
+    return GroundingSample(command_token=f"{red_left}-{say}", command=f"stop at the {say} one", points=points,
+                           box=box, image=image, cam_intrinsic=K, lidar2cam=l2c)
+
+
+def test_attribute_branch_learns_to_pick_the_named_colour_and_round_trips(tmp_path):
+    """Same points, two layouts x two commands: only "red"/"blue" against the image says which object."""
+    torch.manual_seed(0)
+    config = attribute_config()
+    model = build_model(config).train()
+    rng = np.random.default_rng(0)
+    batch = collate([two_colour_scene(rng, left, say) for left in (True, False) for say in ("red", "blue")])
+    out = model.loss(model(batch), batch)
+    assert {"loss_attr_text", "loss_attr_image", "attr_image_accuracy"} <= set(out)
+    assert out["num_attr_named"] == 4
+    out["loss"].backward()
+    attr = [p for p in model.attributes.parameters()]
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in attr)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    for _ in range(40):
+        optimizer.zero_grad()
+        out = model.loss(model(batch), batch)
+        out["loss"].backward()
+        optimizer.step()
+    assert out["attr_image_accuracy"] == 1.0
+    model.eval()
+    left = (model.predict(batch)["boxes"][:, 0] < 0).tolist()
+    assert left == [True, False, False, True]  # red left: red, blue; red right: red, blue
+    save_model(model, config, tmp_path / "ckpt")
+    loaded = load_model(tmp_path / "ckpt")
+    torch.testing.assert_close(loaded.predict(batch)["boxes"], model.predict(batch)["boxes"])
+
+
+def test_attributes_need_the_image_branch():
+    config = attribute_config()
+    del config["model"]["image_encoder"]
+    with pytest.raises(ValueError, match="needs the image branch"):
+        build_model(config)
+    config = attribute_config()
+    config["model"]["attributes"] = {"words": WORDS, "colour": 3}
+    with pytest.raises(ValueError, match="model.attributes"):
+        build_model(config)

@@ -171,6 +171,17 @@ def test_text_encoder_shapes_and_padding_invariance(kind):
     assert not torch.allclose(feats[0], feats[1])
     with pytest.raises(ValueError, match="list of strings"):
         encoder("a bare string")
+    with torch.no_grad():
+        text = encoder.encode(commands)
+    torch.testing.assert_close(text.pooled, feats)
+    lengths = [len(encoder.tokenizer(c)["input_ids"]) for c in commands]
+    assert text.mask.sum(1).tolist() == lengths and text.tokens.shape == (2, max(lengths), encoder.out_channels)
+    if kind == "bert":
+        torch.testing.assert_close(text.tokens[:, 0], feats)  # [CLS]
+    else:  # the forward direction's last real step is its final state
+        half = encoder.gru.hidden_size
+        torch.testing.assert_close(text.tokens[0, lengths[0] - 1, :half], feats[0, :half])
+        assert torch.all(text.tokens[0, lengths[0]:] == 0)
 
 
 # ------------------------------------------------------------------------------------------------- loss
@@ -397,3 +408,5 @@ def test_bev_coordinates_are_the_cell_centres_of_the_head_grid():
     assert torch.equal(flat[0, :, 0, 0], flat[0, :, 119, 39])
     with pytest.raises(ValueError, match="bev_coords needs the BEV grid"):
         TextBEVFusion([4], 8, bev_coords=True)
+
+

@@ -10,8 +10,13 @@
 - ``L = L_conf + reg_weight * L_reg``, each averaged over the samples whose GT centre falls inside
   the BEV grid; samples outside are skipped and counted in ``num_skipped``.
 
+- With ``model.attributes`` (models.attributes) and ``attribute_labels`` (each command's first attribute
+  word, K = none): ``+ attribute_weight * (L_text + L_image)``, the cross-entropy of the command's attribute
+  logits over all samples, and of the image attribute logits at the GT centre cell over the samples that
+  name one.
+
 Keys (``model.loss``): ``gamma`` (0.4), ``reg_weight`` (0.25), ``code_weights`` (optional per-part
-weights, e.g. {offset: 1, z: 1, size: 1, rot: 1}).
+weights, e.g. {offset: 1, z: 1, size: 1, rot: 1}), ``attribute_weight`` (1.0).
 
 Also here: the CenterPoint detector's loss (:class:`DetectionLoss`: Gaussian heatmap targets, focal
 loss, L1 at every object's centre) and the GBD matching loss (:class:`GBDLoss`).
@@ -49,7 +54,8 @@ def masked_softmax_nll(logits: torch.Tensor, mask: torch.Tensor, target_index: t
 
 
 class GroundingLoss(nn.Module):
-    def __init__(self, gamma: float = 0.4, reg_weight: float = 0.25, code_weights: Optional[dict] = None):
+    def __init__(self, gamma: float = 0.4, reg_weight: float = 0.25, code_weights: Optional[dict] = None,
+                 attribute_weight: float = 1.0):
         super().__init__()
         if not 0.0 < gamma <= 1.0:
             raise ValueError(f"model.loss.gamma must be in (0, 1], got {gamma}")
@@ -60,9 +66,22 @@ class GroundingLoss(nn.Module):
         self.gamma = float(gamma)
         self.reg_weight = float(reg_weight)
         self.code_weights = {name: float((code_weights or {}).get(name, 1.0)) for name in REGRESSION_CHANNELS}
+        self.attribute_weight = float(attribute_weight)
 
-    def forward(self, outputs: dict[str, torch.Tensor], gt_boxes: torch.Tensor,
-                coder: CenterGridCoder) -> dict[str, torch.Tensor]:
+    def forward(self, outputs: dict[str, torch.Tensor], gt_boxes: torch.Tensor, coder: CenterGridCoder,
+                attribute_labels: Optional[torch.Tensor] = None) -> dict[str, torch.Tensor]:
+        result = self.grounding(outputs, gt_boxes, coder)
+        if attribute_labels is None:
+            return result
+        if "attr_text_logits" not in outputs:
+            raise ValueError("attribute_labels given but the outputs have no attribute logits (model.attributes)")
+        parts = attribute_losses(outputs, attribute_labels, gt_boxes, coder)
+        result["loss"] = result["loss"] + self.attribute_weight * (parts["loss_attr_text"] + parts["loss_attr_image"])
+        result.update({k: v.detach() for k, v in parts.items()})
+        return result
+
+    def grounding(self, outputs: dict[str, torch.Tensor], gt_boxes: torch.Tensor,
+                  coder: CenterGridCoder) -> dict[str, torch.Tensor]:
         heatmap = outputs["heatmap"]
         logits = heatmap.flatten(1)
         targets = coder.encode(gt_boxes, heatmap.shape[-2:])
@@ -89,6 +108,27 @@ class GroundingLoss(nn.Module):
         result.update(loss=loss_conf + self.reg_weight * loss_reg, loss_conf=loss_conf.detach(),
                       loss_reg=loss_reg.detach(), **{f"loss_{k}": v.detach() for k, v in parts.items()})
         return result
+
+
+def attribute_losses(outputs: dict[str, torch.Tensor], labels: torch.Tensor, gt_boxes: torch.Tensor,
+                     coder: CenterGridCoder) -> dict[str, torch.Tensor]:
+    """Cross-entropies of the attribute heads (models.attributes) against the commands' first attribute word:
+    the command's logits, and the image logits of the GT centre cell."""
+    text_logits, cell_logits = outputs["attr_text_logits"].float(), outputs["attr_cell_logits"]
+    labels = labels.to(text_logits.device)
+    num_words = cell_logits.shape[1]
+    loss_text = F.cross_entropy(text_logits, labels)
+    targets = coder.encode(gt_boxes, cell_logits.shape[-2:])
+    named = targets["valid"] & (labels < num_words)
+    if not named.any():
+        zero = cell_logits.sum() * 0.0
+        return {"loss_attr_text": loss_text, "loss_attr_image": zero, "attr_image_accuracy": zero.detach(),
+                "num_attr_named": named.sum().float()}
+    at_target = cell_logits.flatten(2)[named, :, targets["index"][named]].float()        # (N, K)
+    loss_image = F.cross_entropy(at_target, labels[named])
+    accuracy = (at_target.argmax(1) == labels[named]).float().mean()
+    return {"loss_attr_text": loss_text, "loss_attr_image": loss_image, "attr_image_accuracy": accuracy,
+            "num_attr_named": named.sum().float()}
 
 
 def build_loss(cfg: Optional[dict]) -> GroundingLoss:

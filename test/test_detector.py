@@ -267,7 +267,11 @@ def test_mssg_img_takes_only_the_image_branch_with_init_only(tmp_path):
     fresh = copy.deepcopy(mssg.state_dict())
     stats = init_from(mssg, tmp_path / "det", only=["image_branch"])
     det_state, mssg_state = detector.state_dict(), mssg.state_dict()
-    image = [k for k in mssg_state if k.startswith("image_branch.")]
+    # mssg_img_sim also lifts the raw pixels, so the first conv after the lifting is wider: it stays fresh
+    widened = "image_branch.bev_conv.0.weight"
+    assert mssg_state[widened].shape[1] > det_state[widened].shape[1]
+    assert torch.equal(mssg_state[widened], fresh[widened])
+    image = [k for k in mssg_state if k.startswith("image_branch.") and k != widened]
     assert image and all(torch.equal(mssg_state[k], det_state[k]) for k in image)
     assert stats["loaded"] == len(image)
     point = [k for k in mssg_state if k.split(".")[0] in ("point_encoder", "bev_backbone")]

@@ -148,10 +148,11 @@ class ImageBEVBranch(nn.Module):
         lidar2cam = batch["lidar2cam"].to(device)
         aug = batch.get("aug")
         aug = None if aug is None else aug.to(device)
-        intrinsics = self.encoder.feature_intrinsics(image_intrinsics, tuple(images.shape[-2:]))
+        image_size = tuple(images.shape[-2:])
+        intrinsics = self.encoder.feature_intrinsics(image_intrinsics, image_size)
         lifted, count = self.lifting(features, self.projection(intrinsics, lidar2cam, aug), grid_shape)
         if self.rgb_lifting is not None:
-            pixel_intrinsics = self.encoder.feature_intrinsics(image_intrinsics, tuple(images.shape[-2:]), stride=1)
+            pixel_intrinsics = self.encoder.feature_intrinsics(image_intrinsics, image_size, stride=1)
             colour, _ = self.rgb_lifting(pixels, self.projection(pixel_intrinsics, lidar2cam, aug), grid_shape)
             lifted = torch.cat([lifted, colour.to(lifted.dtype)], dim=1)
         return lifted, count

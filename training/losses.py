@@ -70,21 +70,20 @@ class GroundingLoss(nn.Module):
 
     def forward(self, outputs: dict[str, torch.Tensor], gt_boxes: torch.Tensor, coder: CenterGridCoder,
                 attribute_labels: Optional[torch.Tensor] = None) -> dict[str, torch.Tensor]:
-        result = self.grounding(outputs, gt_boxes, coder)
+        targets = coder.encode(gt_boxes, outputs["heatmap"].shape[-2:])
+        result = self.grounding(outputs, targets)
         if attribute_labels is None:
             return result
         if "attr_text_logits" not in outputs:
             raise ValueError("attribute_labels given but the outputs have no attribute logits (model.attributes)")
-        parts = attribute_losses(outputs, attribute_labels, gt_boxes, coder)
+        parts = attribute_losses(outputs, attribute_labels, targets)
         result["loss"] = result["loss"] + self.attribute_weight * (parts["loss_attr_text"] + parts["loss_attr_image"])
         result.update({k: v.detach() for k, v in parts.items()})
         return result
 
-    def grounding(self, outputs: dict[str, torch.Tensor], gt_boxes: torch.Tensor,
-                  coder: CenterGridCoder) -> dict[str, torch.Tensor]:
-        heatmap = outputs["heatmap"]
-        logits = heatmap.flatten(1)
-        targets = coder.encode(gt_boxes, heatmap.shape[-2:])
+    def grounding(self, outputs: dict[str, torch.Tensor], targets: dict) -> dict[str, torch.Tensor]:
+        """L_conf + reg_weight * L_reg given ``coder.encode`` of the GT boxes on the heatmap's grid."""
+        logits = outputs["heatmap"].flatten(1)
         valid = targets["valid"]
         num_valid = int(valid.sum())
         result = {"num_skipped": torch.tensor(float(len(valid) - num_valid), device=logits.device)}
@@ -100,7 +99,7 @@ class GroundingLoss(nn.Module):
         mask = sample_location_mask(logits.shape[1], index, gamma) if gamma < 1.0 else torch.ones_like(
             logits, dtype=torch.bool)
         loss_conf = masked_softmax_nll(logits, mask, index).mean()
-        predicted = CenterGridCoder.gather({k: v[valid] for k, v in outputs.items()}, index)
+        predicted = CenterGridCoder.gather({k: outputs[k][valid] for k in REGRESSION_CHANNELS}, index)
         parts = {}
         for name in REGRESSION_CHANNELS:
             parts[name] = (predicted[name].float() - targets[name][valid]).abs().sum(dim=1).mean()
@@ -110,15 +109,14 @@ class GroundingLoss(nn.Module):
         return result
 
 
-def attribute_losses(outputs: dict[str, torch.Tensor], labels: torch.Tensor, gt_boxes: torch.Tensor,
-                     coder: CenterGridCoder) -> dict[str, torch.Tensor]:
+def attribute_losses(outputs: dict[str, torch.Tensor], labels: torch.Tensor, targets: dict) -> dict[str, torch.Tensor]:
     """Cross-entropies of the attribute heads (models.attributes) against the commands' first attribute word:
-    the command's logits, and the image logits of the GT centre cell."""
+    the command's logits, and the image logits of the GT centre cell (``targets``: ``coder.encode`` of the GT
+    boxes on the BEV grid the attribute map shares with the heatmap)."""
     text_logits, cell_logits = outputs["attr_text_logits"].float(), outputs["attr_cell_logits"]
     labels = labels.to(text_logits.device)
     num_words = cell_logits.shape[1]
     loss_text = F.cross_entropy(text_logits, labels)
-    targets = coder.encode(gt_boxes, cell_logits.shape[-2:])
     named = targets["valid"] & (labels < num_words)
     if not named.any():
         zero = cell_logits.sum() * 0.0

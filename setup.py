@@ -21,7 +21,7 @@ setup(
     python_requires=">=3.10",
     packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*", "models", "models.*", "training", "training.*"]),
     package_data={
-        "training": ["configs/*.yaml"],
+        "training": ["configs/*.yaml", "configs/_base_/*/*.yaml"],
         PACKAGE: ["config/*.xml"],
     },
     data_files=[

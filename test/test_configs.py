@@ -1,4 +1,14 @@
-"""Every shipped config composes and builds; the CPU configs also run one prediction on a real-sized cloud."""
+"""Every shipped config composes and builds; the CPU configs also run one prediction on a real-sized cloud.
+
+test_configs_resolve_as_the_snapshot pins every top-level config's resolved dict to
+test/fixtures/resolved_configs.json, so reorganising the _base_ files cannot change what a config means.
+After a deliberate config change, regenerate the fixture and review its diff:
+    .venv/bin/python test/test_configs.py --update
+"""
+
+import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,9 +18,31 @@ from training.checkpoint import build_model
 from training.config import CONFIG_DIR, load_config
 from training.sample import GroundingSample, collate
 
-CONFIGS = sorted(p.name for p in CONFIG_DIR.glob("*.yaml") if not p.name.endswith("_base.yaml"))
+# top-level configs only: the pieces they compose live in training/configs/_base_/{models,data,schedules}
+CONFIGS = sorted(p.name for p in CONFIG_DIR.glob("*.yaml"))
+SNAPSHOT = Path(__file__).resolve().parent / "fixtures" / "resolved_configs.json"
 # 180 x 180 x 512 BEV: built here, run on GPU machines only
 HEAVY = {"mssg_talk2car.yaml", "mssg_img_talk2car.yaml", "mssg_pre_talk2car.yaml"}
+
+
+def resolve_all() -> dict:
+    return {name: load_config(name) for name in CONFIGS}
+
+
+def write_snapshot(path: Path = SNAPSHOT) -> None:
+    """Rewrite the fixture from the configs as they are now (``python test/test_configs.py --update``)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(resolve_all(), sort_keys=True, indent=2) + "\n", encoding="utf-8")
+
+
+def test_configs_resolve_as_the_snapshot():
+    expected = json.loads(SNAPSHOT.read_text(encoding="utf-8"))
+    resolved = resolve_all()
+    assert sorted(resolved) == sorted(expected), "configs added or removed: regenerate the snapshot"
+    for name in CONFIGS:
+        assert resolved[name] == expected[name], name
+        # the JSON text too, so that 1 vs 1.0 or a tuple for a list counts as a change
+        assert json.dumps(resolved[name], sort_keys=True) == json.dumps(expected[name], sort_keys=True), name
 
 
 def test_there_are_configs():
@@ -48,3 +80,10 @@ def test_paper_config_keeps_the_paper_settings():
     assert (t["optimizer"], t["schedule"], t["lr"], t["weight_decay"], t["momentum_range"], t["epochs"],
             t["batch_size"]) == ("adamw", "onecycle", 0.001, 0.01, [0.85, 0.95], 20, 4)
     assert cfg["data"]["front_camera_filter"] is True and cfg["data"]["augment"]["scale_range"] == [0.95, 1.05]
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] != ["--update"]:
+        sys.exit("usage: python test/test_configs.py --update   (rewrites test/fixtures/resolved_configs.json)")
+    write_snapshot()
+    print(f"wrote {SNAPSHOT} ({len(CONFIGS)} configs)")

@@ -11,7 +11,6 @@ import torch
 from models.boxes import bev_iou_paired
 from models.gbd import bilinear_bev_sample, roi_points
 from training.checkpoint import build_model, load_model, save_model
-from training.config import load_config
 from training.losses import GBDLoss
 
 torch.set_num_threads(2)
@@ -141,19 +140,3 @@ def test_overfits_eight_sim_samples_and_language_picks_the_proposal(sim_dataroot
     pred = model.predict(batch)["boxes"]
     iou = bev_iou_paired(pred, batch["gt_boxes"])
     assert (iou > 0.9).float().mean() >= 7 / 8, f"IoU with the referred object: {iou.numpy().round(2)}"
-
-
-def test_sim_configs_share_the_detector_architecture():
-    det = load_config("detector_sim.yaml")["model"]
-    for name in ("gbd_gru_sim.yaml", "gbd_bert_sim.yaml"):
-        cfg = load_config(name)
-        assert cfg["model"]["detector"] == {k: det[k] for k in ("point_encoder", "bev_backbone", "head", "decode")}
-        assert cfg["train"]["optimizer"] == "sgd" and cfg["train"]["milestones"] == [0.8]
-    det_t = load_config("detector_talk2car.yaml")["model"]
-    for name in ("gbd_gru_talk2car.yaml", "gbd_bert_talk2car.yaml"):
-        cfg = load_config(name)
-        assert cfg["model"]["detector"] == {k: det_t[k] for k in ("point_encoder", "bev_backbone", "head", "decode")}
-    for name in ("mssg_talk2car.yaml", "mssg_pre_talk2car.yaml"):
-        mssg_t = load_config(name)["model"]
-        assert mssg_t["point_encoder"] == det_t["point_encoder"] and mssg_t["bev_backbone"] == det_t["bev_backbone"]
-    assert load_config("gbd_gru_sim.yaml")["model"]["text_encoder"]["hidden_size"] == 512

@@ -2,8 +2,17 @@
 
 A config file may list ``_base_: [a.yaml, b.yaml]`` (paths relative to itself, or bare names found in
 ``training/configs``); bases are merged in order, then the file itself, dicts recursively, everything else
-replaced. ``--set a.b.c=value`` overrides are applied last, with ``value`` parsed as YAML so numbers, bools
-and lists keep their types.
+replaced. A base may have ``_base_`` of its own (resolved relative to that base). ``--set a.b.c=value``
+overrides are applied last, with ``value`` parsed as YAML so numbers, bools and lists keep their types.
+
+A ``_base_`` entry may also be a mapping that takes one section of a base and places it under another key::
+
+    _base_:
+      - {file: _base_/models/centerpoint_sim.yaml, key: model, into: model.detector}
+
+``file`` is required; ``key`` (dotted, default: the whole resolved file) picks the section, ``into``
+(dotted, default: the top level) is where it lands before the merge. The GBD configs use this to nest the
+detector's architecture under ``model.detector``. Layout of the shipped configs: docs/ARCHITECTURE.md, "Configs".
 """
 from __future__ import annotations
 
@@ -19,8 +28,8 @@ CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 def resolve_config_path(name: str | Path, relative_to: Path | None = None) -> Path:
     """Find a config by path, relative path, or bare name in training/configs."""
     candidates = [Path(name)]
-    if relative_to is not None:
-        candidates.append(relative_to / name)
+    if relative_to is not None:  # an include: next to the including file first
+        candidates.insert(0, relative_to / name)
     candidates += [CONFIG_DIR / name, CONFIG_DIR / f"{name}.yaml"]
     for path in candidates:
         if path.is_file():
@@ -39,6 +48,39 @@ def merge(base: dict, override: dict) -> dict:
     return out
 
 
+_ENTRY_KEYS = ("file", "key", "into")
+
+
+def _parse_base_entry(entry: Any, path: Path) -> tuple[str, str | None, str | None]:
+    """``name`` or ``{file, key, into}`` -> (file, key, into); ValueError naming ``path`` otherwise."""
+    if isinstance(entry, str):
+        return entry, None, None
+    if not isinstance(entry, dict):
+        raise ValueError(f"config {path}: a _base_ entry must be a file name or a mapping "
+                         f"{{file: PATH, key: SECTION, into: SECTION}}, got {entry!r}")
+    unknown = sorted(set(entry) - set(_ENTRY_KEYS))
+    if unknown:
+        raise ValueError(f"config {path}: _base_ entry {entry!r} has unknown keys {unknown} "
+                         f"(allowed: {', '.join(_ENTRY_KEYS)})")
+    if not isinstance(entry.get("file"), str) or not entry["file"]:
+        raise ValueError(f"config {path}: _base_ entry {entry!r} needs file: PATH")
+    for option in ("key", "into"):
+        value = entry.get(option)
+        if value is not None and (not isinstance(value, str) or not all(value.split("."))):
+            raise ValueError(f"config {path}: _base_ entry {entry!r}: {option} must be a dotted section name "
+                             f"such as model.detector, got {value!r}")
+    return entry["file"], entry.get("key"), entry.get("into")
+
+
+def _section(config: dict, dotted: str, base: Path, path: Path) -> Any:
+    node: Any = config
+    for key in dotted.split("."):
+        if not isinstance(node, dict) or key not in node:
+            raise ValueError(f"config {path}: _base_ entry takes key {dotted!r} from {base}, which has no such section")
+        node = node[key]
+    return node
+
+
 def _load_file(path: Path, seen: tuple[Path, ...]) -> dict:
     if path in seen:
         raise ValueError(f"config {path} includes itself through _base_: {' -> '.join(map(str, seen + (path,)))}")
@@ -47,11 +89,27 @@ def _load_file(path: Path, seen: tuple[Path, ...]) -> dict:
     if not isinstance(data, dict):
         raise ValueError(f"config {path} must be a YAML mapping, got {type(data).__name__}")
     bases = data.pop("_base_", [])
-    if isinstance(bases, str):
+    if isinstance(bases, (str, dict)):
         bases = [bases]
+    if not isinstance(bases, list):
+        raise ValueError(f"config {path}: _base_ must be a file name, a mapping or a list of them, got {bases!r}")
     merged: dict = {}
-    for base in bases:
-        merged = merge(merged, _load_file(resolve_config_path(base, path.parent), seen + (path,)))
+    for entry in bases:
+        name, key, into = _parse_base_entry(entry, path)
+        try:
+            base_path = resolve_config_path(name, path.parent)
+        except FileNotFoundError as err:
+            raise FileNotFoundError(f"config {path}: _base_ {err}") from None
+        part: Any = _load_file(base_path, seen + (path,))
+        if key is not None:
+            part = _section(part, key, base_path, path)
+        if into is not None:
+            for k in reversed(into.split(".")):
+                part = {k: part}
+        if not isinstance(part, dict):
+            raise ValueError(f"config {path}: _base_ entry {entry!r} yields {part!r}, not a mapping; "
+                             f"give into: SECTION to place it under a key")
+        merged = merge(merged, part)
     return merge(merged, data)
 
 

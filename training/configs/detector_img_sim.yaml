@@ -4,21 +4,7 @@
 #   python -m training.train --config detector_img_sim.yaml --out runs/det_img_sim
 #   python -m training.detection_eval --checkpoint runs/det_img_sim/model --dataroot data/sim
 # Table 4's rows without augmentation: add --set data.augment=null (to this config and to detector_sim.yaml).
-_base_: detector_sim.yaml
+_base_: [detector_sim.yaml, _base_/models/resnet18_thin.yaml]
 name: detector_img_sim
 data:
   load_image: true
-model:
-  image_encoder:
-    type: resnet
-    depth: 18
-    width: 0.5
-    num_stages: 2
-    input_scale: 0.3
-    out_channels: 32
-    frozen: false
-    pretrained: null
-  image_lifting:
-    heights: [-1.6, -1.0, -0.4, 0.2, 0.8]
-    reduce: mean
-    out_channels: 32

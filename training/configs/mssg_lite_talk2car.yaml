@@ -1,10 +1,9 @@
 # A CPU real-time MSSG for real nuScenes clouds (<= 100 ms per frame on 2 cores, see training.benchmark):
 # PointPillars over the CAM_FRONT frustum only (the referred objects are in the front camera, and the
 # front-camera filter removes everything else anyway), a light SECOND neck at 0.8 m output cells.
-_base_: mssg_base.yaml
+_base_: [_base_/models/mssg.yaml, _base_/data/talk2car.yaml, _base_/schedules/adamw_onecycle_20e.yaml]
 data:
   version: v1.0-trainval
-  front_camera_filter: true
 model:
   point_encoder:
     type: pillars
@@ -19,8 +18,6 @@ model:
     num_upsample_filters: [64, 64]
   fusion:
     channels: 64
-  wsa:
-    num_heads: 4
   head:
     head_channels: 32
     sub_head_convs: 1

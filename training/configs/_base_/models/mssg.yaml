@@ -1,5 +1,6 @@
 # MSSG (Cheng et al. 2023, Sec. 3.3): point encoder -> BEV backbone -> text encoder -> fusion -> 2 WSA -> head.
-# Shared by every MSSG config; the data and schedule come from the configs that include this one.
+# Shared by every MSSG config; the point encoder and grid come from pillars_sim.yaml / voxelnet_talk2car.yaml
+# (or the variant itself), the data and schedule from ../data and ../schedules.
 model:
   type: mssg
   point_encoder:
@@ -31,27 +32,3 @@ model:
   loss:
     gamma: 0.4          # binary-mask negative sampling: keep each location with probability gamma
     reg_weight: 0.25    # lambda in L = L_conf + lambda L_reg
-
-data:
-  front_camera_filter: true
-  load_image: false
-  n_sweeps: 0
-  augment:
-    scale_range: [0.95, 1.05]
-    translate_std: [0.5, 0.5, 0.2]
-
-train:
-  optimizer: adamw
-  schedule: onecycle
-  lr: 0.001
-  weight_decay: 0.01
-  momentum_range: [0.85, 0.95]
-  epochs: 20
-  batch_size: 4
-  seed: 0
-  log_every: 10
-  save_every_steps: 200
-  eval_every_epochs: 0
-
-eval:
-  batch_size: 4

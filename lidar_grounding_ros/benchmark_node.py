@@ -77,17 +77,16 @@ class _Harness:
     def __init__(self):
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import qos_profile_sensor_data
 
-        from lidar_grounding_ros.node import COMMAND_QOS, MARKER_QOS
+        from lidar_grounding_ros.qos import COMMAND_QOS, MARKER_QOS, SENSOR_QOS
 
         self.rclpy = rclpy
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
         self.node = rclpy.create_node("grounder_benchmark", context=self.context)
         R = self.types = messages.rclpy_types()
-        self.points = self.node.create_publisher(R.PointCloud2, "/bench/points", qos_profile_sensor_data)
-        self.camera_info = self.node.create_publisher(R.CameraInfo, "/bench/camera_info", qos_profile_sensor_data)
+        self.points = self.node.create_publisher(R.PointCloud2, "/bench/points", SENSOR_QOS)
+        self.camera_info = self.node.create_publisher(R.CameraInfo, "/bench/camera_info", SENSOR_QOS)
         self.command = self.node.create_publisher(R.String, "/bench/command", COMMAND_QOS)
         self.received = {}
         self._lock = threading.Lock()

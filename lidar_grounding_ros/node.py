@@ -19,6 +19,7 @@ Publishes:
                          text = JSON {score, command, wait_ms, preprocess_ms, model_ms} (RViz ignores
                          it): time waiting for the model, conversion + filtering, model.
   ``grounding/markers``  visualization_msgs/MarkerArray: that box plus a TEXT_VIEW_FACING label.
+QoS: lidar_grounding_ros/qos.py.
 Parameters: model_path, device, min_score, image_sync_tolerance, lidar_to_camera, max_points, fields,
 num_threads, drop_report_period.
 """
@@ -33,17 +34,13 @@ from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializ
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
 from lidar_grounding_ros import messages
 from lidar_grounding_ros.core import (CheckpointError, GrounderCore, GrounderParams, Grounding, LatestSlot,
                                      ParameterError)
 from lidar_grounding_ros.dds import ensure_ros_env
 from lidar_grounding_ros.pointcloud2 import DEFAULT_FIELDS
-
-COMMAND_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
-MARKER_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+from lidar_grounding_ros.qos import COMMAND_QOS, MARKER_QOS, SENSOR_QOS
 
 
 class GrounderNode(Node):
@@ -90,12 +87,11 @@ class GrounderNode(Node):
         # The executor serves ready subscriptions in creation order: command and camera state first,
         # so a cloud that arrives together with them is grounded with the new state.
         self.create_subscription(self.types.String, "command", self._on_command, COMMAND_QOS)
-        self.create_subscription(self.types.CameraInfo, "camera_info", self.core.set_camera_info,
-                                 qos_profile_sensor_data)
+        self.create_subscription(self.types.CameraInfo, "camera_info", self.core.set_camera_info, SENSOR_QOS)
         self.create_subscription(self.types.Float64MultiArray, "lidar_to_camera",
                                  lambda msg: self.core.set_lidar_to_camera(msg.data), COMMAND_QOS)
-        self.create_subscription(self.types.Image, "image", self.core.add_image, qos_profile_sensor_data)
-        self.create_subscription(self.types.PointCloud2, "points", self._on_cloud, qos_profile_sensor_data)
+        self.create_subscription(self.types.Image, "image", self.core.add_image, SENSOR_QOS)
+        self.create_subscription(self.types.PointCloud2, "points", self._on_cloud, SENSOR_QOS)
         self.create_timer(value("drop_report_period").value, self._report_drops)
         self._worker = threading.Thread(target=self._work, name="grounder-worker", daemon=True)
         self._worker.start()

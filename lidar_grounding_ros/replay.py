@@ -5,7 +5,8 @@
 The bag's bytes are published as they are (no deserialisation), so the replay adds no per-message
 work. QoS per type: clouds, images and camera_info sensor-data (best effort, as drivers publish);
 std_msgs String and Float64MultiArray (the command, the extrinsic) reliable + transient-local, so a
-node that starts late still gets the last one; everything else reliable. Before playing it waits
+node that starts late still gets the last one; everything else reliable (``lidar_grounding_ros.qos``,
+``qos_for``). Before playing it waits
 (``--wait-timeout``) until every cloud topic has a subscriber and, with ``--record``, until every
 recorded topic has a publisher, so no message is sent into the void. After the last message it keeps
 recording for ``--linger`` seconds.
@@ -45,16 +46,6 @@ def parse_remaps(items) -> dict:
     return remaps
 
 
-def qos_for(msgtype: str):
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-
-    if msgtype in bags.SENSOR_TYPES:
-        return qos_profile_sensor_data
-    if msgtype in bags.LATCHED_TYPES:
-        return QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    return QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-
-
 def bag_topics(path: Path) -> dict:
     """{topic: msgtype} of a bag."""
     from rosbags.rosbag2 import Reader
@@ -70,6 +61,7 @@ class _Recorder:
 
     def __init__(self, node, out: Path, topics: dict, storage: str):
         from lidar_grounding_ros.messages import import_rclpy_message, typestore
+        from lidar_grounding_ros.qos import qos_for
 
         self.node = node
         self.writer = bags.open_writer(out, storage)
@@ -121,6 +113,7 @@ def replay(bag, rate: float = 1.0, remaps: dict | None = None, record=None, reco
     from rclpy.executors import SingleThreadedExecutor
 
     from lidar_grounding_ros.messages import import_rclpy_message
+    from lidar_grounding_ros.qos import qos_for
 
     context = rclpy.Context()
     rclpy.init(context=context)

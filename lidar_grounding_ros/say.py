@@ -28,7 +28,7 @@ def say(text: str, topic: str = "/command", wait: float = 5.0, hold: float = 1.0
     import rclpy
 
     from lidar_grounding_ros.messages import rclpy_types
-    from lidar_grounding_ros.node import COMMAND_QOS
+    from lidar_grounding_ros.qos import COMMAND_QOS
 
     context = rclpy.Context()
     rclpy.init(context=context)

@@ -165,9 +165,7 @@ class Echo:
     def __init__(self, cloud_topic="/LIDAR_TOP"):
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import qos_profile_sensor_data
-
-        from lidar_grounding_ros.node import COMMAND_QOS, MARKER_QOS
+        from lidar_grounding_ros.qos import COMMAND_QOS, MARKER_QOS, SENSOR_QOS
 
         self.rclpy = rclpy
         self.context = rclpy.Context()
@@ -176,7 +174,7 @@ class Echo:
         R = messages.rclpy_types()
         self.clouds, self.commands = [], []
         self.marker = self.node.create_publisher(R.Marker, "/grounding/marker", MARKER_QOS)
-        self.node.create_subscription(R.PointCloud2, cloud_topic, self._on_cloud, qos_profile_sensor_data)
+        self.node.create_subscription(R.PointCloud2, cloud_topic, self._on_cloud, SENSOR_QOS)
         self.node.create_subscription(R.String, "/command", lambda m: self.commands.append(m.data), COMMAND_QOS)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)

@@ -22,7 +22,7 @@ ensure_ros_env()
 rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not installed")
 
 from lidar_grounding_ros import messages  # noqa: E402
-from lidar_grounding_ros.node import COMMAND_QOS, MARKER_QOS  # noqa: E402
+from lidar_grounding_ros.qos import COMMAND_QOS, MARKER_QOS, SENSOR_QOS  # noqa: E402
 from lidar_grounding_ros.pointcloud2 import array_to_cloud  # noqa: E402
 from test_node_core import SWEEP, TINY_CONFIG, direct_prediction  # noqa: E402
 
@@ -48,12 +48,11 @@ class Harness:
 
     def __init__(self, prefix: str):
         from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import qos_profile_sensor_data
 
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
         self.node = rclpy.create_node("grounder_tester", context=self.context)
-        self.points = self.node.create_publisher(R.PointCloud2, f"{prefix}/points", qos_profile_sensor_data)
+        self.points = self.node.create_publisher(R.PointCloud2, f"{prefix}/points", SENSOR_QOS)
         self.command = self.node.create_publisher(R.String, f"{prefix}/command", COMMAND_QOS)
         self.markers, self.arrays = [], []
         self._lock = threading.Lock()

@@ -53,13 +53,18 @@ class InputError(ValueError):
 
 @dataclass
 class GrounderParams:
-    """The node's ROS parameters (see the node's docstring for their meaning)."""
+    """The node's ROS parameters (see the node's docstring for their meaning).
+
+    The one place their values are checked: at start-up and for every run-time set
+    (:meth:`GrounderCore.update_params`); a bad value raises ParameterError naming it.
+    """
 
     min_score: float = 0.0
     image_sync_tolerance: float = 0.05           # seconds
     lidar_to_camera: Optional[Sequence[float]] = None  # 16 floats, row-major LiDAR -> CAM_FRONT
     max_points: int = 300_000
     fields: Sequence[str] = DEFAULT_FIELDS
+    drop_report_period: float = 10.0             # seconds between the node's drop reports
 
     def __post_init__(self):
         self.fields = tuple(self.fields)
@@ -70,8 +75,12 @@ class GrounderParams:
             raise ParameterError(f"fields has duplicates: {list(self.fields)}")
         if self.max_points < 1:
             raise ParameterError(f"max_points must be >= 1, got {self.max_points}")
-        if self.image_sync_tolerance < 0:
+        if not self.image_sync_tolerance >= 0:  # also NaN
             raise ParameterError(f"image_sync_tolerance must be >= 0 s, got {self.image_sync_tolerance}")
+        if math.isnan(self.min_score):
+            raise ParameterError("min_score must be a number, got nan")
+        if not 0 < self.drop_report_period < math.inf:
+            raise ParameterError(f"drop_report_period must be > 0 s and finite, got {self.drop_report_period}")
         if self.lidar_to_camera is not None and len(self.lidar_to_camera) == 0:
             self.lidar_to_camera = None
         if self.lidar_to_camera is not None:
@@ -276,6 +285,26 @@ class GrounderCore:
             raise CheckpointError(f"cannot load the checkpoint {path}: {e}") from e
         return cls(model, config, params, device=device, logger=logger)
 
+    def update_params(self, **changes) -> GrounderParams:
+        """Apply run-time parameter changes (GrounderParams field -> new value) all at once.
+
+        The new set is validated by GrounderParams, as at start-up; a ParameterError leaves every value
+        as it was. Swapped under the lock, so a cloud being grounded sees either the old or the new set.
+        A new ``lidar_to_camera`` replaces the extrinsic in use (also one from the topic; an empty one
+        unsets it); the topic's next message overrides it again.
+        """
+        from dataclasses import fields, replace
+
+        unknown = sorted(set(changes) - {f.name for f in fields(GrounderParams)})
+        if unknown:
+            raise ParameterError(f"unknown parameter(s) {unknown}")
+        with self._lock:
+            params = replace(self.params, **changes)
+            self.params = params
+            if "lidar_to_camera" in changes:
+                self._lidar_to_camera = params.lidar_to_camera
+        return params
+
     def warm_up(self) -> float:
         """One prediction on a synthetic cloud, so the first real cloud is not slowed by lazy
         initialisation (allocator, kernels, tokenizer caches); returns its duration in ms."""
@@ -297,16 +326,28 @@ class GrounderCore:
 
     # ------------------------------------------------------------------ logging helpers
 
+    def _emit(self, level: str, message: str) -> None:
+        # One call site per level: rclpy's logger raises when one call site logs at another severity
+        # (e.g. the low_score info, then the max_points warning, once min_score is set at run time).
+        if level == "debug":
+            self.log.debug(message)
+        elif level == "info":
+            self.log.info(message)
+        elif level == "warning":
+            self.log.warning(message)
+        else:
+            self.log.error(message)
+
     def _once(self, key: str, level: str, message: str) -> None:
         if key not in self._warned:
             self._warned.add(key)
-            getattr(self.log, level)(message)
+            self._emit(level, message)
 
     def _throttled(self, key: str, level: str, message: str, period_s: float = 5.0) -> None:
         now = time.monotonic()
         if now - self._last_log.get(key, -math.inf) >= period_s:
             self._last_log[key] = now
-            getattr(self.log, level)(message)
+            self._emit(level, message)
 
     def drop(self, error: InputError) -> None:
         """Count and log one dropped message."""
@@ -413,7 +454,7 @@ class GrounderCore:
 
     def nearest_image(self, stamp_ns: int):
         """The buffered Image nearest in time to ``stamp_ns`` within image_sync_tolerance, or None."""
-        tolerance_ns = self.params.image_sync_tolerance * 1e9
+        tolerance_ns = self.params.image_sync_tolerance * 1e9  # one read: update_params swaps params
         with self._lock:
             candidates = list(self._images)
         if not candidates:
@@ -425,14 +466,15 @@ class GrounderCore:
 
     def points_from_cloud(self, msg) -> np.ndarray:
         """Cloud -> the model's input points, exactly as the offline loader makes them. Raises InputError."""
+        params = self.params  # one snapshot per cloud: update_params may swap them meanwhile
         try:
-            points = cloud_to_array(msg, self.params.fields, missing="zeros")
+            points = cloud_to_array(msg, params.fields, missing="zeros")
         except CloudError as e:
             raise InputError("bad_cloud", f"cloud dropped: {e}") from None
-        lacking = [f for f in self.params.fields if f not in {pf.name for pf in msg.fields}]
+        lacking = [f for f in params.fields if f not in {pf.name for pf in msg.fields}]
         if lacking:
             self._once("lacking" + ",".join(lacking), "warning",
-                       f"clouds lack {lacking}: those channels are zeros (fields: {list(self.params.fields)})")
+                       f"clouds lack {lacking}: those channels are zeros (fields: {list(params.fields)})")
         total = int(msg.width) * int(msg.height)
         if points.shape[0] == 0:
             reason = "empty cloud" if total == 0 else f"all {total} points are NaN/Inf"
@@ -443,10 +485,10 @@ class GrounderCore:
             points = np.compress(self._frustum_mask(points), points, axis=0)  # = points[mask], 6x faster
             if points.shape[0] == 0:
                 raise InputError("empty_cloud", "cloud dropped: no point lies in the front camera's view")
-        if points.shape[0] > self.params.max_points:
+        if points.shape[0] > params.max_points:
             self._throttled("max_points", "warning", f"cloud has {points.shape[0]} points (after filtering), more "
-                            f"than max_points={self.params.max_points}: subsampled evenly")
-            points = subsample(points, self.params.max_points)
+                            f"than max_points={params.max_points}: subsampled evenly")
+            points = subsample(points, params.max_points)
         if self.n_sweeps:
             points = np.concatenate([points, np.zeros((points.shape[0], 1), np.float32)], axis=1)
         return points if points.flags.writeable else points.copy()
@@ -523,8 +565,9 @@ class GrounderCore:
             return None
         timings = {"preprocess_ms": 1e3 * (prepared - start), "model_ms": 1e3 * (done - prepared),
                    "points": int(points.shape[0])}
-        if not (score >= self.params.min_score):
-            self._throttled("low_score", "info", f"score {score:.3f} < min_score {self.params.min_score}: "
+        min_score = self.params.min_score
+        if not (score >= min_score):
+            self._throttled("low_score", "info", f"score {score:.3f} < min_score {min_score}: "
                             f"box withdrawn (DELETE) for {self.short(command, 60)!r}")
             return Grounding(stamp_ns, frame_id, command, score=score, reason="low_score", timings_ms=timings)
         if not np.isfinite(box).all():

@@ -20,16 +20,22 @@ Publishes:
                          it): time waiting for the model, conversion + filtering, model.
   ``grounding/markers``  visualization_msgs/MarkerArray: that box plus a TEXT_VIEW_FACING label.
 QoS: lidar_grounding_ros/qos.py.
-Parameters: model_path, device, min_score, image_sync_tolerance, lidar_to_camera, max_points, fields,
-num_threads, drop_report_period.
+
+Parameters come in two kinds (the list below is made from ``PARAMETERS``, the one table in this
+module; a new parameter must say its kind there). Run-time parameters apply when set while the node
+runs (``ros2 param set /grounder min_score 0.3``); a bad value is refused with the reason and the
+old value stays. Read-only parameters are read once at start-up: a set is refused; restart the node.
+A bad value at start-up stops the node with exit code 2.
 """
 from __future__ import annotations
 
 import sys
 import threading
 import time
+from typing import Any, NamedTuple
 
 import rclpy
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -43,19 +49,55 @@ from lidar_grounding_ros.pointcloud2 import DEFAULT_FIELDS
 from lidar_grounding_ros.qos import COMMAND_QOS, MARKER_QOS, SENSOR_QOS
 
 
+class ParameterSpec(NamedTuple):
+    default: Any        # the declared default, or a Parameter.Type: typed, no default (unset)
+    read_only: bool     # True: read at start-up only, a run-time set is refused (restart to change)
+    description: str
+
+
+# The node's parameters, one row each: name -> (default, read_only, description). Declarations, the
+# run-time checks and the docstring all come from this table. Run-time ones are GrounderParams fields,
+# validated by GrounderParams at start-up and on every set alike.
+PARAMETERS: dict[str, ParameterSpec] = {
+    "model_path": ParameterSpec("", True, "checkpoint directory (config.json + model.safetensors)"),
+    "device": ParameterSpec("cpu", True, "torch device of the model (cpu, cuda, cuda:1, ...)"),
+    "min_score": ParameterSpec(0.0, False, "a box scoring below it is withdrawn: DELETE instead of the box"),
+    "image_sync_tolerance": ParameterSpec(0.05, False, "s: the Image nearest in time to a cloud is used when at "
+                                                       "most this far from it (image-branch checkpoints)"),
+    "lidar_to_camera": ParameterSpec(Parameter.Type.DOUBLE_ARRAY, False,
+                                     "16 floats, row-major rigid 4x4 LiDAR -> CAM_FRONT (front-camera filter, "
+                                     "image branch); the lidar_to_camera topic overrides it, a set replaces the "
+                                     "topic's last value"),
+    "max_points": ParameterSpec(300_000, False, "a cloud with more points (after filtering) is subsampled evenly"),
+    "fields": ParameterSpec(list(DEFAULT_FIELDS), True, "PointCloud2 fields read, in the model's channel order "
+                                                        "(missing ones are zeros)"),
+    "num_threads": ParameterSpec(0, True, "torch CPU threads (0: torch's default)"),
+    "drop_report_period": ParameterSpec(10.0, False, "s between the log lines counting dropped messages"),
+}
+READ_ONLY_REASON = "{name} is read-only: it is read once at start-up; restart the node to change it"
+
+
+def _parameter_doc() -> str:
+    lines = ["", "Parameters:"]
+    for name, spec in PARAMETERS.items():
+        default = "unset" if isinstance(spec.default, Parameter.Type) else repr(spec.default)
+        kind = "read-only" if spec.read_only else "run-time"
+        lines.append(f"  ``{name}`` ({kind}, default {default}): {spec.description}")
+    return "\n".join(lines) + "\n"
+
+
+__doc__ += _parameter_doc()
+
+
 class GrounderNode(Node):
     def __init__(self, node_name: str = "grounder", **kwargs):
         super().__init__(node_name, **kwargs)
-        declare = self.declare_parameter
-        declare("model_path", "")
-        declare("device", "cpu")
-        declare("min_score", 0.0)
-        declare("image_sync_tolerance", 0.05)
-        declare("lidar_to_camera", Parameter.Type.DOUBLE_ARRAY)
-        declare("max_points", 300_000)
-        declare("fields", list(DEFAULT_FIELDS))
-        declare("num_threads", 0)
-        declare("drop_report_period", 10.0)
+        for name, spec in PARAMETERS.items():
+            constraints = READ_ONLY_REASON.format(name=name) if spec.read_only else "run-time: applied when set"
+            # read-only parameters are refused in _on_set_parameters, not with the descriptor's read_only
+            # flag: rclpy's refusal for that flag would not tell the caller to restart the node
+            self.declare_parameter(name, spec.default, ParameterDescriptor(description=spec.description,
+                                                                           additional_constraints=constraints))
         value = self.get_parameter
 
         threads = value("num_threads").value
@@ -70,7 +112,8 @@ class GrounderNode(Node):
         params = GrounderParams(min_score=value("min_score").value,
                                 image_sync_tolerance=value("image_sync_tolerance").value,
                                 lidar_to_camera=list(extrinsic) if extrinsic is not None else None,
-                                max_points=value("max_points").value, fields=list(value("fields").value))
+                                max_points=value("max_points").value, fields=list(value("fields").value),
+                                drop_report_period=value("drop_report_period").value)
         self.core = GrounderCore.from_checkpoint(value("model_path").value, value("device").value, params,
                                                  logger=self.get_logger())
         self.get_logger().info(
@@ -92,7 +135,8 @@ class GrounderNode(Node):
                                  lambda msg: self.core.set_lidar_to_camera(msg.data), COMMAND_QOS)
         self.create_subscription(self.types.Image, "image", self.core.add_image, SENSOR_QOS)
         self.create_subscription(self.types.PointCloud2, "points", self._on_cloud, SENSOR_QOS)
-        self.create_timer(value("drop_report_period").value, self._report_drops)
+        self._drop_timer = self.create_timer(params.drop_report_period, self._report_drops)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self._worker = threading.Thread(target=self._work, name="grounder-worker", daemon=True)
         self._worker.start()
 
@@ -108,6 +152,34 @@ class GrounderNode(Node):
         result = self.core.set_command(msg.data)
         if result is not None:
             self.publish(result)
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        """A run-time parameter set (all of it or nothing): read-only ones are refused; the values are
+        validated by GrounderParams (the start-up rules) and swapped into the core at once."""
+        changes = {}
+        for parameter in parameters:
+            spec = PARAMETERS.get(parameter.name)
+            if spec is None:  # rclpy's own (use_sim_time)
+                continue
+            if spec.read_only:
+                return SetParametersResult(successful=False, reason=READ_ONLY_REASON.format(name=parameter.name))
+            value = parameter.value
+            changes[parameter.name] = list(value) if parameter.name == "lidar_to_camera" else value
+        if not changes:
+            return SetParametersResult(successful=True)
+        old_period = self.core.params.drop_report_period
+        try:
+            params = self.core.update_params(**changes)
+        except ParameterError as e:
+            self.get_logger().warning(f"parameter set refused: {e}")
+            return SetParametersResult(successful=False, reason=str(e))
+        if params.drop_report_period != old_period:
+            self.destroy_timer(self._drop_timer)
+            self._drop_timer = self.create_timer(params.drop_report_period, self._report_drops)
+        shown = {k: ("unset" if k == "lidar_to_camera" and params.lidar_to_camera is None else v)
+                 for k, v in changes.items()}
+        self.get_logger().info("parameters set: " + ", ".join(f"{k} {v}" for k, v in shown.items()))
+        return SetParametersResult(successful=True)
 
     def _report_drops(self) -> None:
         report = self.core.drops.report()
@@ -168,7 +240,7 @@ def main(args=None) -> int:
         rclpy.spin(node)
     except (CheckpointError, ParameterError, InvalidParameterTypeException) as e:
         rclpy.logging.get_logger("grounder").fatal(str(e))
-        return 2
+        return 2  # bad input, as training.cli.BAD_INPUT (the node's runtime imports no training code)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

@@ -212,3 +212,119 @@ def test_node_exits_nonzero_on_a_bad_checkpoint_or_parameter(ros_env, tmp_path, 
                               env=ros_env, capture_output=True, text=True, timeout=120)
         assert done.returncode == 2, done.stdout + done.stderr
         assert what in done.stderr and expected in done.stderr, done.stderr
+
+
+def test_every_parameter_says_its_kind():
+    """One table (node.PARAMETERS) makes the declarations and the docstring; run-time parameters are applied
+    through GrounderCore.update_params, so each must be a GrounderParams field (validated there)."""
+    from dataclasses import fields
+
+    from lidar_grounding_ros import node
+    from lidar_grounding_ros.core import GrounderParams
+
+    assert {"model_path", "device", "fields", "num_threads"} == {n for n, s in node.PARAMETERS.items() if s.read_only}
+    runtime = {n for n, s in node.PARAMETERS.items() if not s.read_only}
+    assert runtime == {"min_score", "image_sync_tolerance", "max_points", "drop_report_period", "lidar_to_camera"}
+    assert runtime <= {f.name for f in fields(GrounderParams)}
+    for name, spec in node.PARAMETERS.items():
+        kind = "read-only" if spec.read_only else "run-time"
+        assert isinstance(spec.read_only, bool) and spec.description and f"``{name}`` ({kind}," in node.__doc__
+
+
+class ParameterClient:
+    """The node's parameter services, through rclpy's AsyncParameterClient on the tester's participant."""
+
+    def __init__(self, tester: Harness, node_name: str = "grounder"):
+        from rclpy.parameter_client import AsyncParameterClient
+
+        self.client = AsyncParameterClient(tester.node, node_name)
+        assert self.client.wait_for_services(timeout_sec=30.0), "the node's parameter services did not appear"
+
+    @staticmethod
+    def _wait(future, what: str, timeout: float = 20.0):
+        deadline = time.monotonic() + timeout
+        while not future.done():
+            assert time.monotonic() < deadline, f"timed out waiting for {what}"
+            time.sleep(0.02)
+        return future.result()
+
+    def set(self, **values) -> list:
+        """One SetParametersResult per value (rclpy's set_parameters: each set on its own)."""
+        from rclpy.parameter import Parameter
+
+        future = self.client.set_parameters([Parameter(name, value=value) for name, value in values.items()])
+        return list(self._wait(future, f"set {sorted(values)}").results)
+
+    def get(self, *names) -> dict:
+        from rclpy.parameter import parameter_value_to_python
+
+        response = self._wait(self.client.get_parameters(list(names)), f"get {names}")
+        return {name: parameter_value_to_python(v) for name, v in zip(names, response.values)}
+
+
+def test_runtime_parameters_apply_validate_and_refuse_read_only(checkpoint, tester, ros_env, nuscenes_samples_dir,
+                                                                 tmp_path):
+    points = np.fromfile(nuscenes_samples_dir / SWEEP, dtype=np.float32).reshape(-1, 5)
+    tester.command.publish(R.String(data="the white truck"))
+    log_path = tmp_path / "node.log"
+    node = start_node(checkpoint[0], ros_env, log_path)
+    node_log = lambda: log_path.read_text()  # noqa: E731
+
+    def marker_of(stamp):
+        tester.wait_for(lambda: any(messages.stamp_to_ns(m.header.stamp) == stamp for _, m in tester.markers), 30,
+                        f"the marker of cloud {stamp}", node_log)
+        return next(m for _, m in tester.markers if messages.stamp_to_ns(m.header.stamp) == stamp)
+
+    try:
+        deadline = time.monotonic() + NODE_START_TIMEOUT_S
+        while tester.points.get_subscription_count() == 0 or tester.node.count_publishers("grounding/marker") == 0:
+            assert node.poll() is None, f"the node exited with {node.returncode}\n{node_log()}"
+            assert time.monotonic() < deadline, f"the node did not come up\n{node_log()}"
+            time.sleep(0.1)
+        tester.wait_for(lambda: "command: 'the white truck'" in node_log(), 20, "the late command", node_log)
+        params = ParameterClient(tester)
+        stamp = 1_532_402_927_647_951_000
+        tester.points.publish(cloud_msg(points, stamp))
+        assert marker_of(stamp).action == R.Marker.ADD
+
+        # 1. A run-time min_score above any score: the next cloud's marker is a DELETE.
+        [result] = params.set(min_score=2.0)
+        assert result.successful, result.reason
+        assert params.get("min_score") == {"min_score": 2.0}
+        tester.points.publish(cloud_msg(points, stamp + 1))
+        assert marker_of(stamp + 1).action == R.Marker.DELETE
+
+        # 2. Bad values are refused with the reason (the start-up rules); the old values stay.
+        for name, value, reason in (("min_score", "high", "Wrong parameter type"),
+                                    ("max_points", 0, "max_points must be >= 1"),
+                                    ("lidar_to_camera", [1.0] * 5, "16 floats"),
+                                    ("drop_report_period", 0.0, "drop_report_period must be > 0")):
+            [result] = params.set(**{name: value})
+            assert not result.successful and reason in result.reason, (name, result.reason)
+        assert params.get("min_score", "max_points", "drop_report_period") == {
+            "min_score": 2.0, "max_points": 300_000, "drop_report_period": 1.0}
+
+        # 3. Read-only parameters: refused, the reason says so and that a restart is needed.
+        for name, value in (("model_path", "/elsewhere"), ("device", "cuda"), ("fields", ["x", "y", "z"]),
+                            ("num_threads", 2)):
+            [result] = params.set(**{name: value})
+            assert not result.successful and "read-only" in result.reason and "restart" in result.reason, result
+        assert params.get("model_path") == {"model_path": str(checkpoint[0])}
+
+        # 4. Several at once (each applied on its own), incl. the extrinsic and the drop-report timer.
+        identity = np.eye(4).ravel().tolist()
+        results = params.set(min_score=0.0, max_points=1000, lidar_to_camera=identity, drop_report_period=0.5)
+        assert all(r.successful for r in results), [r.reason for r in results]
+        tester.points.publish(cloud_msg(points, stamp + 2))
+        assert marker_of(stamp + 2).action == R.Marker.ADD
+        tester.wait_for(lambda: "more than max_points=1000: subsampled evenly" in node_log(), 10,
+                        "the max_points warning", node_log)
+        assert list(params.get("lidar_to_camera")["lidar_to_camera"]) == identity
+        text = node_log()
+        for line in ("parameters set: min_score 2.0", "parameter set refused: max_points must be >= 1",
+                     "parameters set: drop_report_period 0.5"):
+            assert line in text, f"{line!r} missing from the node log\n{text}"
+        assert node.poll() is None, text
+    finally:
+        code = stop_process_group(node)
+    assert code == 0, f"the node exited with {code} on SIGINT\n{node_log()}"

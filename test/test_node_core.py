@@ -304,6 +304,35 @@ def test_low_score_publishes_delete(model, real_frame, caplog):
     assert "< min_score 0.99: box withdrawn (DELETE)" in caplog.text
 
 
+def test_update_params_validates_like_start_up_and_swaps_atomically(model, real_frame):
+    core = make_core(model, front_camera_filter=True)
+    core.set_command("the car")
+    before = core.params
+    for changes, match in (({"max_points": 0}, "max_points"), ({"lidar_to_camera": [1.0] * 5}, "16 floats"),
+                           ({"min_score": 0.5, "image_sync_tolerance": -1.0}, "image_sync_tolerance"),
+                           ({"min_score": float("nan")}, "min_score"), ({"drop_report_period": 0.0}, "drop_report"),
+                           ({"model_path": "x"}, "unknown parameter")):
+        with pytest.raises(ParameterError, match=match):
+            core.update_params(**changes)
+        assert core.params is before  # all or nothing: min_score stayed too
+    with pytest.raises(ParameterError, match="drop_report_period"):
+        GrounderParams(drop_report_period=-1.0)  # the start-up rule is the same code
+
+    core.set_camera_info(messages.camera_info_msg(T, messages.make_header(T, 0, "CAM_FRONT"), real_frame["intrinsic"],
+                                                  real_frame["width"], real_frame["height"]))
+    msg = cloud(real_frame["points"])
+    assert core.ground(msg) is None and core.drops.total["no_extrinsic"] == 1
+    params = core.update_params(lidar_to_camera=real_frame["lidar2cam"].ravel().tolist(), min_score=2.0,
+                                max_points=500)
+    assert core.params is params and params.max_points == 500 and params.fields == before.fields
+    result = core.ground(msg)  # the extrinsic now set, the new min_score applies: DELETE
+    assert result.is_delete and result.reason == "low_score" and result.timings_ms["points"] == 500
+    core.update_params(min_score=0.0)
+    assert not core.ground(msg).is_delete
+    core.update_params(lidar_to_camera=[])  # unsets it, as an empty parameter at start-up
+    assert core.ground(msg) is None and core.drops.total["no_extrinsic"] == 2
+
+
 def test_bad_images_and_camera_info(model, caplog):
     caplog.set_level(logging.WARNING, logger="lidar_grounding_ros")
     core = make_core(model)

@@ -88,7 +88,14 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> None:
+def main(argv=None) -> int:
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sweep", type=Path, default=DEFAULT_SWEEP, help="a nuScenes .pcd.bin (float32 x 5)")
     parser.add_argument("--repeats", type=int, default=50, help="timed calls per reader and layout")
@@ -99,4 +106,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

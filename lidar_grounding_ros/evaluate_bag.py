@@ -100,16 +100,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from training.evaluate import report
     from training.metrics import write_json
 
-    try:
-        result, predictions, stats = evaluate_bag(args.out_bag, args.ground_truth, args.topic)
-    except (FileNotFoundError, ValueError) as e:
-        log.error(str(e))
-        return 1
+    result, predictions, stats = evaluate_bag(args.out_bag, args.ground_truth, args.topic)
     log.info("%d commands, %d paired with a marker, %d markers paired with no command", stats["commands"],
              stats["paired"], stats["unpaired_markers"])
     report(result, args.json)

@@ -133,15 +133,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from training.cli import BadInput
+
     try:
         summary = make_bag(args.dataroot, args.commands, args.out, version=args.version, limit=args.limit,
                            storage=args.storage, period=args.period, command_lead=args.command_lead,
                            images=not args.no_images)
-    except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:
-        log.error(str(e))
-        return 1
+    except KeyError as e:  # a dataroot without a record the loader needs
+        raise BadInput(f"{args.dataroot}: missing {e}") from e
     log.info("wrote %s: %d commands; %s", args.out, summary["commands"],
              ", ".join(f"{t} {n}" for t, n in sorted(summary["messages"].items())))
     print("lidar_to_camera (static LiDAR -> CAM_FRONT, row-major; also in the bag metadata):")

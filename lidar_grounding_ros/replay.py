@@ -193,24 +193,26 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     record_topics = None
     if args.record_topic:
         unknown = [t for t in args.record_topic if t not in RECORD_TYPES]
         if unknown:
-            log.error("--record-topic knows %s, not %s", sorted(RECORD_TYPES), unknown)
-            return 1
+            parser.error(f"--record-topic knows {sorted(RECORD_TYPES)}, not {unknown}")
         record_topics = {t: RECORD_TYPES[t] for t in args.record_topic}
-    try:
-        summary = replay(args.bag, rate=args.rate, remaps=parse_remaps(args.remap), record=args.record,
-                         record_topics=record_topics, wait_for=args.wait_for, wait_timeout=args.wait_timeout,
-                         linger=args.linger, storage=args.storage)
-    except (FileNotFoundError, FileExistsError, ValueError, TimeoutError) as e:
-        log.error(str(e))
-        return 1
-    except KeyboardInterrupt:
-        return 130
+    # bad bags and flags: ValueError / FileNotFoundError (exit 2); no node in time: TimeoutError (exit 1)
+    summary = replay(args.bag, rate=args.rate, remaps=parse_remaps(args.remap), record=args.record,
+                     record_topics=record_topics, wait_for=args.wait_for, wait_timeout=args.wait_timeout,
+                     linger=args.linger, storage=args.storage)
     log.info("published %s in %.1f s (at most %.0f ms behind schedule)",
              ", ".join(f"{t} {n}" for t, n in sorted(summary["published"].items())), summary["duration_s"],
              summary["late_ms_max"])

@@ -48,6 +48,13 @@ def say(text: str, topic: str = "/command", wait: float = 5.0, hold: float = 1.0
 
 
 def main(argv=None) -> int:
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m lidar_grounding_ros.say", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("text", help='the command ("" stops grounding)')
@@ -58,9 +65,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     matched = say(args.text, args.topic, args.wait, args.hold)
     if matched == 0:
-        print(f"say: no subscriber on {args.topic} within {args.wait:.0f} s; nobody heard the command",
-              file=sys.stderr)
-        return 1
+        from training.cli import Failure
+
+        raise Failure(f"no subscriber on {args.topic} within {args.wait:.0f} s; nobody heard the command")
     print(f"say: published {args.text!r} on {args.topic} ({matched} subscriber(s))")
     return 0
 

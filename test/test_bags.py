@@ -104,7 +104,7 @@ def test_make_bag_cli(sim_dataroot, tmp_path):
     again = subprocess.run([sys.executable, "-m", "lidar_grounding_ros.make_bag", "--dataroot", str(sim_dataroot),
                             "--commands", str(sim_dataroot / "talk2car" / "val_commands.json"), "--out", str(out)],
                            cwd=REPO, capture_output=True, text=True, timeout=300)
-    assert again.returncode == 1 and "already exists" in again.stderr
+    assert again.returncode == 2 and "already exists" in again.stderr  # bad input (training.cli)
 
 
 # ------------------------------------------------------------------------- evaluate_bag pairing
@@ -153,7 +153,7 @@ def test_evaluate_bag_cli_errors(tmp_path):
     done = subprocess.run([sys.executable, "-m", "lidar_grounding_ros.evaluate_bag", str(tmp_path / "none"),
                            "--ground-truth", str(tmp_path / "gt")], cwd=REPO, capture_output=True, text=True,
                           timeout=120)
-    assert done.returncode == 1 and "does not exist" in done.stderr
+    assert done.returncode == 2 and "does not exist" in done.stderr  # bad input (training.cli)
 
 
 # ------------------------------------------------------------------------- replay and say (real DDS)
@@ -246,7 +246,9 @@ def test_replay_fails_clearly_without_a_subscriber(tmp_path, ros_env):
     env["ROS_DOMAIN_ID"] = str((int(env["ROS_DOMAIN_ID"]) + 101) % 232)  # an empty domain
     done = subprocess.run([sys.executable, "-m", "lidar_grounding_ros.replay", str(tmp_path / "in"),
                            "--wait-timeout", "2"], cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+    # a failure while running (training.cli): exit 1, one line
     assert done.returncode == 1 and "no subscriber on /LIDAR_TOP after 2 s" in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr, done.stderr
 
 
 def test_say_reaches_a_late_subscriber(ros_env):

@@ -66,10 +66,11 @@ def test_table_rows_in_paper_order_with_last_eval_and_benchmark(tmp_path, capsys
     assert out.read_text() in capsys.readouterr().out
 
 
-def test_run_without_evaluation_is_a_clear_error(tmp_path, caplog):
+def test_run_without_evaluation_is_a_clear_error(tmp_path, capsys):
     run = _run(tmp_path, "empty", {"name": "mssg_sim", "model": {"type": "mssg"}})
     assert main(["--runs", str(run)]) == 2
-    assert "no evaluation" in caplog.text
+    err = capsys.readouterr().err  # training.cli: one line "error: ..." on stderr
+    assert "error: " in err and "no evaluation" in err
     assert main(["--runs", str(tmp_path / "missing")]) == 2
 
 

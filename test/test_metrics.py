@@ -275,10 +275,12 @@ def test_evaluate_cli_errors_and_help(tmp_path, capsys, caplog):
     (tmp_path / "ann.json").write_text(json.dumps([ann("a", category="vehicle.car")]))
     (tmp_path / "p.json").write_text("[]")
     assert evaluate.main(["--predictions", str(tmp_path / "p.json"), "--annotations", str(tmp_path / "ann.json")]) == 2
-    assert "ann.json entry 0" in caplog.text and "'category'" in caplog.text
+    err = capsys.readouterr().err  # training.cli: one line "error: ..." on stderr
+    assert "error: " in err and "ann.json entry 0" in err and "'category'" in err
     assert evaluate.main(["--predictions", str(tmp_path / "nope.json"), "--annotations",
                           str(tmp_path / "ann.json")]) == 2
-    assert "predictions file not found" in caplog.text and "nope.json" in caplog.text
+    err = capsys.readouterr().err
+    assert "predictions file not found" in err and "nope.json" in err
     with pytest.raises(SystemExit) as exit_info:
         evaluate.main(["--annotations", str(tmp_path / "ann.json")])
     assert exit_info.value.code == 2 and "--predictions" in capsys.readouterr().err

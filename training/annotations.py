@@ -42,6 +42,13 @@ def write_json_atomic(records, out: Path) -> None:
 
 
 def main(argv=None) -> int:
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m training.annotations",
         description="Convert a Talk2Car command file's CAM_FRONT boxes into LiDAR-frame ground truth (ANN.json) "

@@ -152,6 +152,13 @@ def format_detector_table(rows: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     p = argparse.ArgumentParser(prog="python -m training.compare", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -168,13 +175,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if not args.runs and not args.detectors:
         p.error("give --runs and/or --detectors")
-    try:
-        runs = [read_run(r, args.eval_name) for r in args.runs]
-        detectors = [read_detector_run(r) for r in args.detectors]
-        bench = json.loads(args.benchmark.read_text(encoding="utf-8")) if args.benchmark else None
-    except (FileNotFoundError, ValueError) as e:
-        log.error("%s", e)
-        return 2
+    runs = [read_run(r, args.eval_name) for r in args.runs]
+    detectors = [read_detector_run(r) for r in args.detectors]
+    bench = json.loads(args.benchmark.read_text(encoding="utf-8")) if args.benchmark else None
     rows = []
     for r in runs:
         if r["name"] is None:

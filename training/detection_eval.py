@@ -161,13 +161,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     args = build_parser().parse_args(argv)
+    from training.cli import BadInput
+
     try:
         detector, dataset = load_detector_and_dataset(args)
-    except (FileNotFoundError, ValueError, KeyError) as e:
-        log.error("%s", e)
-        return 2
+    except KeyError as e:  # a checkpoint config or dataroot without a record it needs
+        raise BadInput(f"{args.checkpoint} on {args.dataroot}: missing {e}") from e
     summary = evaluate_detector(detector, dataset, detector.point_encoder.voxelizer.point_cloud_range,
                                 dataset.front_camera_filter, args.batch_size, args.device, not args.quiet)
     print(format_summary(summary))

@@ -109,29 +109,28 @@ def evaluate_checkpoint(args) -> dict:
 
 
 def main(argv=None) -> int:
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.checkpoint is not None:
         if args.dataroot is None:
             parser.error("--checkpoint needs --dataroot")
-        try:
-            result = evaluate_checkpoint(args)
-        except (FileNotFoundError, ValueError) as e:
-            log.error("%s", e)
-            return 2
+        result = evaluate_checkpoint(args)
         report(result, args.json)
         return 0
     if args.predictions is None or args.annotations is None:
         parser.error("give --checkpoint MODEL_DIR --dataroot D, or both --predictions P.json and --annotations ANN.json")
-    try:
-        predictions = load_json_list(args.predictions, "predictions")
-        annotations = load_json_list(args.annotations, "annotations")
-        result = evaluate_predictions(predictions, annotations, prediction_source=args.predictions,
-                                      annotation_source=args.annotations)
-    except (FileNotFoundError, ValueError) as e:
-        log.error("%s", e)
-        return 2
+    predictions = load_json_list(args.predictions, "predictions")
+    annotations = load_json_list(args.annotations, "annotations")
+    result = evaluate_predictions(predictions, annotations, prediction_source=args.predictions,
+                                  annotation_source=args.annotations)
     report(result, args.json)
     return 0
 

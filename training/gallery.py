@@ -45,6 +45,13 @@ def write_gallery(dataroot: Path, annotations_path: Path, predictions_path: Path
 
 
 def main(argv=None) -> int:
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m training.gallery", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataroot", required=True, type=Path, help="nuScenes-format dataroot")

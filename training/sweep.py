@@ -41,6 +41,13 @@ def sweep_markdown(key: str, rows: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m training.sweep", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", required=True, help="training config (a path or a name in training/configs)")
@@ -108,8 +115,9 @@ def main(argv=None) -> int:
     (args.out / "sweep.md").write_text(table + "\n")
     print("\n" + table + "\n")
     if failed:
-        log.error("failed values: %s", failed)
-        return 1
+        from training.cli import Failure
+
+        raise Failure(f"failed values: {failed}")
     return 0
 
 

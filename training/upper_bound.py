@@ -34,16 +34,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        proposals = load_json_list(args.proposals, "proposals")
-        annotations = load_json_list(args.annotations, "annotations")
-        result = upper_bound(proposals, annotations, proposal_source=args.proposals,
-                             annotation_source=args.annotations)
-    except (FileNotFoundError, ValueError) as e:
-        log.error("%s", e)
-        return 2
+    proposals = load_json_list(args.proposals, "proposals")
+    annotations = load_json_list(args.annotations, "annotations")
+    result = upper_bound(proposals, annotations, proposal_source=args.proposals, annotation_source=args.annotations)
     print(format_upper_bound(result))
     if args.json:
         write_json(result, args.json)

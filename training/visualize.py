@@ -247,6 +247,13 @@ def _find_commands(dataroot: Path, given: Optional[Sequence[Path]], tokens: set[
 
 
 def main(argv=None) -> int:
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m training.visualize",
         description="Draw one PNG per annotated command: BEV LiDAR cloud with GT (yellow) and prediction (red) "

@@ -51,15 +51,18 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None) -> int:
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")
-    try:
-        summary = generate_dataroot(args.out, seed=args.seed, n_train=args.train, n_val=args.val,
-                                    workers=args.workers, progress=not args.quiet)
-    except (ValueError, OSError) as err:
-        log.error("%s", err)
-        return 2
+    summary = generate_dataroot(args.out, seed=args.seed, n_train=args.train, n_val=args.val, workers=args.workers,
+                                progress=not args.quiet)
     log.info("wrote %s: %s", args.out, summary.one_line())
     return 0
 

@@ -69,6 +69,13 @@ def scene_rate(seed: int, n_scenes: int) -> tuple[float, float]:
 
 
 def main(argv=None) -> int:
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m training.sim.benchmark", description=__doc__,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--scenes", type=int, default=2, help="scenes for the per-stage table")

@@ -18,7 +18,7 @@ Per rate it reports:
   report) over clouds published; grounded = clouds that got a marker;
 - the node's RSS at start and end, and its peak.
 
-``run(model_dir, duration_s, rates)`` returns the rows for ``python -m training.benchmark``.
+``run(model_dir, duration_s, rates)`` returns the rows for ``python -m lidar_grounding_ros.benchmark --node``.
 """
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
 """One exit convention for every tool (training.cli): 2 = bad input, 1 = a failure while running."""
+import ast
 import json
 import subprocess
 import sys
@@ -44,6 +45,8 @@ def test_bad_input_exits_2(tmp_path):
         ("training.evaluate", ["--predictions", tmp_path / "missing.json", "--annotations", tmp_path / "ann.json"],
          "missing.json"),
         ("training.compare", ["--runs", tmp_path / "no_run"], "no_run"),
+        ("training.benchmark", ["--node", tmp_path], "unrecognized arguments: --node"),  # moved to lidar_grounding_ros
+        ("lidar_grounding_ros.benchmark", ["--node", tmp_path / "no_model"], "not a checkpoint directory"),
         ("lidar_grounding_ros.replay", [tmp_path / "no_bag"], "does not exist"),
         ("lidar_grounding_ros.evaluate_bag", [tmp_path / "no_bag", "--ground-truth", tmp_path / "gt"],
          "does not exist"),
@@ -65,3 +68,14 @@ def test_a_failure_while_running_exits_1(ros_env):
     assert done.returncode == FAILURE, done.stdout + done.stderr
     assert "error: no subscriber on /nobody/command" in done.stderr and "Traceback" not in done.stderr
 
+
+def test_training_never_imports_lidar_grounding_ros():
+    """The layering of docs/ARCHITECTURE.md: training may not import the ROS package, lazily or not."""
+    offenders = []
+    for path in sorted((REPO / "training").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            offenders += [f"{path.relative_to(REPO)}:{node.lineno} {n}" for n in names
+                          if n.split(".")[0] == "lidar_grounding_ros"]
+    assert not offenders, offenders

@@ -11,6 +11,8 @@ Timed: what the node does per cloud -- the front-camera filter (when the config 
 image branch (`model.image_encoder`; the JPEG is decoded once, outside the timing) -- after warm-up. Weights are random unless --checkpoints is given:
 latency does not depend on the weights. GBD rows time detector + RoI pooling + matching end to end;
 ``ratios.mssg_over_gbd`` = MSSG / GBD latency of the first MSSG and GBD rows with the same point encoder.
+The grounder node and PointCloud2 benchmarks: ``python -m lidar_grounding_ros.benchmark --node MODEL_DIR``
+/ ``--pointcloud2`` (the same flags, plus those).
 """
 from __future__ import annotations
 
@@ -124,30 +126,24 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m training.benchmark", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser(prog: str = "python -m training.benchmark", description: str = __doc__,
+                 json_help: str = "write {machine, rows, ratios} here") -> argparse.ArgumentParser:
+    """The model-row flags; ``python -m lidar_grounding_ros.benchmark`` adds its node and PointCloud2 ones."""
+    p = argparse.ArgumentParser(prog=prog, description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--configs", nargs="+", default=DEFAULT_CONFIGS, help="config names or paths (one row each)")
     p.add_argument("--checkpoints", nargs="*", default=[], help="checkpoint dirs to time as extra rows")
     p.add_argument("--runs", type=int, default=20, help="timed runs per row (>= 20)")
     p.add_argument("--warmup", type=int, default=3, help="untimed warm-up runs")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
-    p.add_argument("--node", type=Path, metavar="MODEL_DIR",
-                   help="also run the grounder node on this checkpoint and report end-to-end latency, node overhead, "
-                        "delivery and RSS at 10 and 20 Hz (lidar_grounding_ros.benchmark_node) under 'node'")
-    p.add_argument("--node-duration", type=float, default=20.0, help="seconds of replay per rate for --node "
-                                                                     "(600 for the 10-minute soak)")
-    p.add_argument("--pointcloud2", action="store_true",
-                   help="also compare PointCloud2 -> numpy against the per-field copy (under 'pointcloud2')")
-    p.add_argument("--json", type=Path, help="write {machine, rows, ratios[, node, pointcloud2]} here")
-    p.add_argument("--_row", nargs=2, metavar=("CONFIG", "CHECKPOINT"), help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
-    if args._row:
-        config, checkpoint = args._row
-        print(json.dumps(time_one(config, checkpoint or None, args.runs, args.warmup, args.threads)))
-        return 0
+    p.add_argument("--json", type=Path, help=json_help)
+    return p
+
+
+def run_rows(args, parser: argparse.ArgumentParser) -> dict:
+    """Time every config and checkpoint of ``args`` (one subprocess each), print the table and return
+    ``{machine, rows, ratios}``."""
     if args.runs < 20:
-        p.error("--runs must be >= 20")
+        parser.error("--runs must be >= 20")
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads),
                HF_HUB_OFFLINE="1")
     rows = []
@@ -172,16 +168,25 @@ def main(argv=None) -> int:
     print(format_table(rows))
     for k, v in ratios.items():
         print(f"{k}: {v:.3f}")
-    if args.pointcloud2:
-        from lidar_grounding_ros import benchmark_pc2
+    return result
 
-        result["pointcloud2"] = benchmark_pc2.run()
-        print(benchmark_pc2.format_table(result["pointcloud2"]))
-    if args.node:
-        from lidar_grounding_ros import benchmark_node
 
-        result["node"] = benchmark_node.run(args.node, duration_s=args.node_duration, threads=args.threads)
-        print(benchmark_node.format_table(result["node"]))
+def main(argv=None) -> int:
+    """Exit codes: training.cli (0 done, 2 bad input, 1 failure while running)."""
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+def _main(argv=None) -> int:
+    p = build_parser()
+    p.add_argument("--_row", nargs=2, metavar=("CONFIG", "CHECKPOINT"), help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args._row:
+        config, checkpoint = args._row
+        print(json.dumps(time_one(config, checkpoint or None, args.runs, args.warmup, args.threads)))
+        return 0
+    result = run_rows(args, p)
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
     return 0

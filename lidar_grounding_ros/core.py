@@ -4,7 +4,7 @@ The node (``lidar_grounding_ros.node``) is a thin rclpy shell around :class:`Gro
 this is tested with plain pytest. Messages are read by attribute only (rclpy or rosbags messages, or
 anything with the same fields).
 
-Preprocessing equals the offline pipeline (``training.dataset.Talk2CarDataset``): the same channels
+Preprocessing equals the offline pipeline (``training.data.nuscenes.Talk2CarDataset``): the same channels
 in the same order, the same NaN handling and, when the checkpoint's config has
 ``data.front_camera_filter``, the very same ``front_camera_mask`` function with the LiDAR -> camera
 extrinsic and the latest camera_info. So the node's box for a cloud equals the offline prediction.
@@ -26,8 +26,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from lidar_grounding_ros.pointcloud2 import DEFAULT_FIELDS, CloudError, cloud_to_array
-from training.dataset import front_camera_mask
-from training.sample import GroundingSample, collate
+from models.inputs import GroundingSample, collate, front_camera_mask
 
 REPLACEMENT_CHARACTER = "\ufffd"
 # Image encodings the grounder converts to RGB (channels in order, bytes per pixel).
@@ -272,7 +271,7 @@ class GrounderCore:
     @classmethod
     def from_checkpoint(cls, model_path, device: str = "cpu", params: GrounderParams | None = None, logger=None):
         """Load ``model_path`` (config.json + model.safetensors); CheckpointError names what is wrong."""
-        from training.checkpoint import load_config_of, load_model
+        from models.checkpoint import load_config_of, load_model
 
         if not model_path:
             raise CheckpointError("parameter model_path is empty: pass a checkpoint directory "

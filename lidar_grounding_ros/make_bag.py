@@ -3,7 +3,7 @@
     python -m lidar_grounding_ros.make_bag --dataroot D [--version V] --commands F --out BAG
         [--limit N] [--storage mcap|sqlite3] [--period 1.0] [--command-lead 0.2] [--no-images]
 
-Samples come from the offline loader (training.dataset.Talk2CarDataset, with the front-camera filter
+Samples come from the offline loader (training.data.nuscenes.Talk2CarDataset, with the front-camera filter
 off so the bag holds the FULL sweep), so boxes, points and calibration are exactly what the offline
 evaluation sees. Works for the real nuScenes + Talk2Car and for the embedded dataroot of
 ``python -m training.sim``. Topics and the ground-truth convention: lidar_grounding_ros/bags.py.
@@ -61,7 +61,7 @@ def _image_size(dataset, index: int, sample) -> tuple[int, int]:
 def make_bag(dataroot, commands, out, version=None, limit=None, storage="mcap", period=1.0, command_lead=0.2,
              images=True, progress=True) -> dict:
     """Write the bag; returns a summary {commands, messages per topic, lidar_to_camera (16 floats)}."""
-    from training.dataset import Talk2CarDataset
+    from training.data.nuscenes import Talk2CarDataset
     from training.inference import annotation_record
 
     if period <= command_lead or command_lead <= 0:

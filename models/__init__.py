@@ -1,1 +1,2 @@
-"""Torch modules and box geometry for LiDAR grounding (no ROS, no file I/O)."""
+"""Torch modules, box geometry, the models' input contract and checkpoint loading: all the grounder's
+runtime needs (no ROS, no training code, no nuScenes devkit)."""

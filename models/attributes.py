@@ -32,6 +32,8 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from models.registry import call_with_config
+
 COLOUR_WORDS = ("white", "black", "silver", "grey|gray", "red", "blue", "green", "yellow", "orange", "brown")
 
 
@@ -94,7 +96,4 @@ def build_attributes(cfg: dict | None, image_channels: int | None, text_channels
         raise ValueError(f"model.attributes must be a mapping (e.g. {{words: [red, blue]}}) or null, got {cfg!r}")
     if image_channels is None:
         raise ValueError("model.attributes needs the image branch (model.image_encoder): colour is only in the image")
-    try:
-        return AttributeGrounding(image_channels, text_channels, **cfg)
-    except TypeError as e:
-        raise ValueError(f"model.attributes: {e}") from None
+    return call_with_config(AttributeGrounding, "model.attributes", image_channels, text_channels, **cfg)

@@ -16,6 +16,8 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from models.registry import Registry
+
 
 def _bn2d(channels: int) -> nn.BatchNorm2d:
     return nn.BatchNorm2d(channels, eps=1e-3)
@@ -70,12 +72,9 @@ class SecondBEVBackbone(nn.Module):
         return torch.cat([o[:, :, :h, :w] for o in outs], dim=1)
 
 
+BEV_BACKBONES = Registry("model.bev_backbone", default="second")
+BEV_BACKBONES.register("second", SecondBEVBackbone)
+
+
 def build_bev_backbone(cfg: dict, in_channels: int) -> SecondBEVBackbone:
-    cfg = dict(cfg)
-    kind = cfg.pop("type", "second")
-    if kind != "second":
-        raise ValueError(f"model.bev_backbone.type must be 'second', got {kind!r}")
-    try:
-        return SecondBEVBackbone(in_channels, **cfg)
-    except TypeError as e:
-        raise ValueError(f"model.bev_backbone: {e}") from None
+    return BEV_BACKBONES.build(cfg, in_channels)

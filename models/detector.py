@@ -8,7 +8,7 @@ The point encoder and BEV backbone are MSSG's own modules under the same attribu
 them into MSSG by name and shape (the paper's "MSSG + Pre"). The head is ``det_head`` (not ``head``):
 MSSG's grounding head must not be initialised from the detection head.
 
-Heatmap channels follow ``training.classes.SUPER_CLASSES``. ``detect(batch)`` decodes, per sample,
+Heatmap channels follow ``models.classes.SUPER_CLASSES``. ``detect(batch)`` decodes, per sample,
 the ``pre_max`` highest heatmap peaks over all classes, suppresses same-class centres closer than
 the class's circle-NMS distance (CenterPoint: squared metres, car 4, truck/c.v. 12, bus/trailer 10,
 barrier 1, motorcycle/bicycle 0.85, pedestrian/cone 0.175) and keeps the best ``num_proposals``:
@@ -32,15 +32,12 @@ from typing import Optional, Sequence
 import torch
 from torch import nn
 
-from models.bev_backbone import build_bev_backbone
-from models.heads import CenterGridCoder, GroundingHead
+from models.classes import NUM_CLASSES, SUPER_CLASSES
+from models.heads import CenterGridCoder, GroundingHead, build_head
 from models.image_lifting import ImageBEVBranch, build_image_branch
-from models.point_encoders import build_point_encoder
+from models.registry import call_with_config
+from models.trunk import build_bev_trunk
 
-# training.classes.SUPER_CLASSES order (models/ must not import training/; test_detector checks they agree)
-NUM_CLASSES = 10
-DETECTION_CLASSES = ("car", "truck", "construction_vehicle", "bus", "trailer", "barrier", "motorcycle", "bicycle",
-                     "pedestrian", "traffic_cone")
 CIRCLE_NMS_DIST2 = {"car": 4.0, "truck": 12.0, "construction_vehicle": 12.0, "bus": 10.0, "trailer": 10.0,
                     "barrier": 1.0, "motorcycle": 0.85, "bicycle": 0.85, "pedestrian": 0.175, "traffic_cone": 0.175}
 HEATMAP_PRIOR_BIAS = -2.19  # CenterPoint: sigmoid(-2.19) = 0.1, so the focal loss starts balanced
@@ -151,41 +148,65 @@ class CenterPointDetector(nn.Module):
         return {"boxes": det["boxes"][:, 0], "scores": det["scores"][:, 0]}
 
 
+def build_detection_head(head_cfg: dict, in_channels: int) -> GroundingHead:
+    """CenterPoint's 10-class head (``model.head`` keys), its heatmap bias at the focal loss's prior."""
+    head = build_head(head_cfg, in_channels, num_classes=NUM_CLASSES)
+    nn.init.constant_(head.sub_heads["heatmap"][-1].bias, HEATMAP_PRIOR_BIAS)
+    return head
+
+
+class AuxDetection(nn.Module):
+    """Context supervision for a grounding model (LidaRefer supervises the context objects too): the detector's
+    10-class head on the grounding model's per-cloud BEV features, trained on every annotated object of the
+    keyframe with the detector's loss (``criterion``, attached by training.checkpoint) at ``weight``.
+    Inference never runs it."""
+
+    PREFIX = "det_"
+
+    def __init__(self, in_channels: int, head_cfg: dict, weight: float = 1.0):
+        super().__init__()
+        if not weight >= 0:
+            raise ValueError(f"model.aux_detection.weight must be >= 0, got {weight}")
+        self.head = build_detection_head(head_cfg, in_channels)
+        self.weight = float(weight)
+        self.criterion: Optional[nn.Module] = None
+
+    def forward(self, bev: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {self.PREFIX + k: v for k, v in self.head(bev).items()}
+
+    def split(self, outputs: dict) -> tuple[dict, dict]:
+        """(the grounding outputs, this head's maps without the prefix)."""
+        mine = {k[len(self.PREFIX):]: v for k, v in outputs.items() if k.startswith(self.PREFIX)}
+        return {k: v for k, v in outputs.items() if not k.startswith(self.PREFIX)}, mine
+
+    def loss(self, maps: dict, batch: dict, coder: CenterGridCoder) -> dict[str, torch.Tensor]:
+        if self.criterion is None:
+            raise RuntimeError("model.aux_detection has no loss; build the model with training.checkpoint.build_model")
+        if "all_boxes" not in batch or "all_labels" not in batch:
+            raise KeyError("model.aux_detection needs batch['all_boxes'] and ['all_labels']: set data.all_boxes: true")
+        return {"aux_" + k: v for k, v in self.criterion(maps, batch["all_boxes"], batch["all_labels"], coder).items()}
+
+
 def build_detector(model_cfg: dict, criterion: Optional[nn.Module] = None) -> CenterPointDetector:
     """Assemble the detector from its ``model`` section (see the module docstring for the keys)."""
-    if "point_encoder" not in model_cfg:
-        raise ValueError(f"model.point_encoder is required (got sections {sorted(model_cfg)})")
-    point_encoder = build_point_encoder(model_cfg["point_encoder"])
-    bev_backbone = build_bev_backbone(model_cfg.get("bev_backbone", {}), point_encoder.out_channels)
-    voxelizer = point_encoder.voxelizer
-    stride = point_encoder.stride * bev_backbone.stride
-    coder = CenterGridCoder(voxelizer.point_cloud_range, [v * stride for v in voxelizer.voxel_size[:2]])
+    point_encoder, bev_backbone, coder = build_bev_trunk(model_cfg)
     image_branch = None
     head_in = bev_backbone.out_channels
     if model_cfg.get("image_encoder") is not None:
         image_branch = build_image_branch(model_cfg["image_encoder"], model_cfg.get("image_lifting", {}), coder.origin,
                                           coder.cell_size)
         head_in += image_branch.out_channels
-    head_cfg = dict(model_cfg.get("head", {}))
-    head_cfg.pop("type", None)
-    try:
-        det_head = GroundingHead(head_in, num_classes=NUM_CLASSES, **head_cfg)
-    except TypeError as e:
-        raise ValueError(f"model.head: {e}") from None
-    nn.init.constant_(det_head.sub_heads["heatmap"][-1].bias, HEATMAP_PRIOR_BIAS)
+    det_head = build_detection_head(model_cfg.get("head", {}), head_in)
     decode = dict(model_cfg.get("decode", {}))
     dist2 = decode.pop("nms_dist2", None)
     if isinstance(dist2, dict):
-        unknown = set(dist2) - set(DETECTION_CLASSES)
+        unknown = set(dist2) - set(SUPER_CLASSES)
         if unknown:
             raise ValueError(f"model.decode.nms_dist2: unknown classes {sorted(unknown)}")
-        dist2 = [float(dist2.get(name, CIRCLE_NMS_DIST2[name])) for name in DETECTION_CLASSES]
+        dist2 = [float(dist2.get(name, CIRCLE_NMS_DIST2[name])) for name in SUPER_CLASSES]
     elif isinstance(dist2, (int, float)):
         dist2 = [float(dist2)] * NUM_CLASSES
     elif dist2 is None:
         dist2 = list(CIRCLE_NMS_DIST2.values())
-    try:
-        return CenterPointDetector(point_encoder, bev_backbone, det_head, coder, nms_dist2=dist2,
-                                   criterion=criterion, image_branch=image_branch, **decode)
-    except TypeError as e:
-        raise ValueError(f"model.decode: {e}") from None
+    return call_with_config(CenterPointDetector, "model.decode", point_encoder, bev_backbone, det_head, coder,
+                            nms_dist2=dist2, criterion=criterion, image_branch=image_branch, **decode)

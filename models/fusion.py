@@ -20,6 +20,8 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from models.heads import cell_centers
+from models.registry import Registry
 
 COORD_SCALE_M = 50.0
 BEV_MERGES = {"concat": lambda maps: torch.cat(maps, dim=1), "add": lambda maps: functools.reduce(torch.add, maps),
@@ -29,8 +31,7 @@ BEV_MERGES = {"concat": lambda maps: torch.cat(maps, dim=1), "add": lambda maps:
 def bev_coordinates(origin: Sequence[float], cell_size: Sequence[float], shape: Sequence[int]) -> torch.Tensor:
     """(3, H, W): x, y and range of every cell centre (row = y, column = x), divided by COORD_SCALE_M."""
     h, w = int(shape[0]), int(shape[1])
-    xs = float(origin[0]) + (torch.arange(w, dtype=torch.float32) + 0.5) * float(cell_size[0])
-    ys = float(origin[1]) + (torch.arange(h, dtype=torch.float32) + 0.5) * float(cell_size[1])
+    xs, ys = cell_centers(origin, cell_size, (h, w))
     x, y = xs.view(1, w).expand(h, w), ys.view(h, 1).expand(h, w)
     return torch.stack([x, y, torch.hypot(x, y)]) / COORD_SCALE_M
 
@@ -68,14 +69,11 @@ class TextBEVFusion(nn.Module):
         return self.text_proj(text)[:, :, None, None] * bev
 
 
+FUSIONS = Registry("model.fusion", default="product")
+FUSIONS.register("product", TextBEVFusion)
+
+
 def build_fusion(cfg: dict, bev_channels: Sequence[int], text_channels: int,
                  grid: tuple[Sequence[float], Sequence[float]] | None = None) -> TextBEVFusion:
     """``grid`` = (origin, cell size) of the BEV map in metres, used by ``bev_coords``."""
-    cfg = dict(cfg)
-    kind = cfg.pop("type", "product")
-    if kind != "product":
-        raise ValueError(f"model.fusion.type must be 'product', got {kind!r}")
-    try:
-        return TextBEVFusion(bev_channels, text_channels, grid=grid, **cfg)
-    except TypeError as e:
-        raise ValueError(f"model.fusion: {e}") from None
+    return FUSIONS.build(cfg, bev_channels, text_channels, grid=grid)

@@ -37,7 +37,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.detector import CenterPointDetector, build_detector
-from models.text_encoders import build_text_encoder, grounding_inputs
+from models.inputs import grounding_inputs, per_command
+from models.registry import call_with_config
+from models.text_encoders import build_text_encoder
 
 MAX_TEMPERATURE = 100.0
 
@@ -120,15 +122,17 @@ class GBD(nn.Module):
         return {"loaded": len(matched), "skipped": len(state) - len(matched), "total_in_model": len(own)}
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
-        _, commands = grounding_inputs(batch)
-        with torch.no_grad():
+        _, commands, cloud_index = grounding_inputs(batch)
+        with torch.no_grad():  # detection and RoI features once per cloud, then per command (grouped batches)
             det = self.detector(batch)
             proposals = self.detector.decode(det)
         coder = self.detector.coder
+        c, k = proposals["boxes"].shape[:2]
+        roi = bilinear_bev_sample(det["bev"], roi_points(proposals["boxes"]).reshape(c, k * 5, 2), coder.origin,
+                                  coder.cell_size).reshape(c, k, -1)
+        roi = per_command(roi, cloud_index)
+        proposals = {name: per_command(t, cloud_index) for name, t in proposals.items()}
         boxes = proposals["boxes"]
-        b, k = boxes.shape[:2]
-        roi = bilinear_bev_sample(det["bev"], roi_points(boxes).reshape(b, k * 5, 2), coder.origin, coder.cell_size)
-        roi = roi.reshape(b, k, -1)
         f_p = F.normalize(self.roi_mlp(roi), dim=-1)
         f_t = F.normalize(self.text_mlp(self.text_encoder(commands)), dim=-1)
         cosine = torch.einsum("bkc,bc->bk", f_p, f_t)
@@ -163,7 +167,5 @@ def build_gbd(model_cfg: dict, tokenizer, bert: Optional[nn.Module] = None,
             raise ValueError(f"model.{section} is required for model.type gbd (got sections {sorted(model_cfg)})")
     detector = build_detector(model_cfg["detector"])
     text_encoder = build_text_encoder(model_cfg["text_encoder"], tokenizer, bert)
-    try:
-        return GBD(detector, text_encoder, criterion=criterion, **model_cfg.get("matching", {}))
-    except TypeError as e:
-        raise ValueError(f"model.matching: {e}") from None
+    return call_with_config(GBD, "model.matching", detector, text_encoder, criterion=criterion,
+                            **model_cfg.get("matching", {}))

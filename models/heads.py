@@ -9,12 +9,13 @@ BN + ReLU layers before each sub-head's 1x1 output conv, CenterPoint's SepHead h
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 import torch
 from torch import nn
 
 from models.boxes import normalize_angle
+from models.registry import Registry
 
 REGRESSION_CHANNELS = {"offset": 2, "z": 1, "size": 3, "rot": 2}
 
@@ -38,6 +39,19 @@ class GroundingHead(nn.Module):
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         x = self.shared(x)
         return {name: head(x) for name, head in self.sub_heads.items()}
+
+
+def cell_centers(origin: Sequence[float], cell_size: Sequence[float], shape: Sequence[int], device=None,
+                 dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+    """The BEV grid's cell centres in metres: x of every column (W,) and y of every row (H,).
+
+    The one definition of where a cell lies (row = y, column = x, cell ``(r, c)`` covers
+    ``origin + [c, c + 1) * cell``): the fusion's coordinates and the image lifting use it.
+    """
+    h, w = int(shape[0]), int(shape[1])
+    xs = float(origin[0]) + (torch.arange(w, device=device, dtype=dtype) + 0.5) * float(cell_size[0])
+    ys = float(origin[1]) + (torch.arange(h, device=device, dtype=dtype) + 0.5) * float(cell_size[1])
+    return xs, ys
 
 
 class CenterGridCoder:
@@ -98,13 +112,22 @@ class CenterGridCoder:
         yaw = normalize_angle(torch.atan2(values["rot"][..., 0], values["rot"][..., 1]))
         return torch.cat([xy, values["z"], torch.exp(values["size"]), yaw.unsqueeze(-1)], dim=-1)
 
+    def decode_grounding(self, maps: dict[str, torch.Tensor], logit_bonus: Optional[torch.Tensor] = None) -> dict:
+        """One box per command at the heatmap argmax: ``boxes`` (B, 7), ``scores`` (B,) = the softmax probability of
+        that cell over all cells (in [0, 1]), ``index`` (B,) the flat cell. ``logit_bonus`` (B, H, W) or
+        (B, 1, H, W) is added to the heatmap logits first (a prior, e.g. a tracked object's last position).
 
-def build_head(cfg: dict, in_channels: int) -> GroundingHead:
-    cfg = dict(cfg)
-    kind = cfg.pop("type", "center")
-    if kind != "center":
-        raise ValueError(f"model.head.type must be 'center', got {kind!r}")
-    try:
-        return GroundingHead(in_channels, **cfg)
-    except TypeError as e:
-        raise ValueError(f"model.head: {e}") from None
+        Every grounding backend decodes here, after its graph: torch, and the exported ones (as tensors)."""
+        logits = maps["heatmap"].flatten(1).float()
+        if logit_bonus is not None:
+            logits = logits + logit_bonus.reshape(logits.shape).to(logits)
+        scores, index = torch.softmax(logits, dim=1).max(dim=1)
+        return {"boxes": self.decode(maps, index), "scores": scores, "index": index}
+
+
+HEADS = Registry("model.head", default="center")
+HEADS.register("center", GroundingHead)
+
+
+def build_head(cfg: dict, in_channels: int, num_classes: int = 1) -> GroundingHead:
+    return HEADS.build(cfg, in_channels, num_classes=num_classes)

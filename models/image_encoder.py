@@ -1,7 +1,7 @@
 """Image encoder F_i of MSSG + Img (Cheng et al. 2023, Sec. 3.4): a ResNet on the CAM_FRONT image.
 
 The paper uses a pretrained ResNet-152; any of the torchvision depths can be built here with transformers'
-``ResNetModel``. Pretrained weights are copied in by ``training.checkpoint`` (models/ does no file I/O);
+``ResNetModel``. Pretrained weights are copied in by ``models.checkpoint.build_model``;
 a fresh encoder is randomly initialised. On CPU the image is downscaled first (``input_scale``) and the
 widths can be thinned (``width``), so a 1600x900 frame costs a few ms instead of seconds.
 
@@ -13,13 +13,15 @@ Keys (``model.image_encoder``):
 - ``out_channels`` (64): a 1x1 conv + BN + ReLU neck maps the last stage to this width.
 - ``frozen`` (false): the ResNet keeps its weights and BN statistics (the neck still trains).
 - ``pretrained`` (null): a local ``ResNetModel``/``ResNetForImageClassification`` folder, read by
-  ``training.checkpoint.build_model``; null = random initialisation (logged loudly there).
+  ``models.checkpoint.build_model``; null = random initialisation (logged loudly there).
 """
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from models.registry import Registry
 
 # depth -> (block type, blocks per stage, standard stage widths)
 RESNET_DEPTHS = {
@@ -126,12 +128,9 @@ class ResNetImageEncoder(nn.Module):
         return a @ intrinsics
 
 
+IMAGE_ENCODERS = Registry("model.image_encoder", default="resnet")
+IMAGE_ENCODERS.register("resnet", ResNetImageEncoder)
+
+
 def build_image_encoder(cfg: dict) -> ResNetImageEncoder:
-    cfg = dict(cfg)
-    kind = cfg.pop("type", "resnet")
-    if kind != "resnet":
-        raise ValueError(f"model.image_encoder.type must be 'resnet', got {kind!r}")
-    try:
-        return ResNetImageEncoder(**cfg)
-    except TypeError as e:
-        raise ValueError(f"model.image_encoder: {e}") from None
+    return IMAGE_ENCODERS.build(cfg)

@@ -32,7 +32,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from models.heads import cell_centers
 from models.image_encoder import ResNetImageEncoder, build_image_encoder
+from models.registry import call_with_config
 
 log = logging.getLogger(__name__)
 DEFAULT_HEIGHTS = (-1.6, -1.0, -0.4, 0.2, 0.8)
@@ -64,8 +66,7 @@ class PseudoCubeLifting(nn.Module):
         """(H, W, Z, 3) pseudo points: cell centres x heights; row = y, column = x."""
         h, w = int(grid_shape[0]), int(grid_shape[1])
         device, dtype = self.heights.device, self.heights.dtype
-        xs = self.origin[0] + (torch.arange(w, device=device, dtype=dtype) + 0.5) * self.cell_size[0]
-        ys = self.origin[1] + (torch.arange(h, device=device, dtype=dtype) + 0.5) * self.cell_size[1]
+        xs, ys = cell_centers(self.origin, self.cell_size, (h, w), device=device, dtype=dtype)
         z = self.heights.numel()
         return torch.stack([xs.view(1, w, 1).expand(h, w, z), ys.view(h, 1, 1).expand(h, w, z),
                             self.heights.view(1, 1, z).expand(h, w, z)], dim=-1)
@@ -138,7 +139,7 @@ class ImageBEVBranch(nn.Module):
         valid-height counts."""
         for key in ("cam_intrinsics", "lidar2cam"):
             if key not in batch:
-                raise KeyError(f"the image branch needs batch[{key!r}] with batch['images'] (training.sample.collate "
+                raise KeyError(f"the image branch needs batch[{key!r}] with batch['images'] (models.inputs.collate "
                                "adds it when samples carry an image)")
         images = batch["images"]
         device = images.device
@@ -179,10 +180,7 @@ def build_image_branch(encoder_cfg: dict, lifting_cfg: dict, origin: Sequence[fl
     width = cfg.pop("out_channels", encoder.out_channels) if out_channels is None else out_channels
     cfg.pop("out_channels", None)
     rgb = bool(cfg.pop("rgb", False))
-    try:
-        lifting = PseudoCubeLifting(origin, cell_size, **cfg)
-    except TypeError as e:
-        raise ValueError(f"model.image_lifting: {e}") from None
+    lifting = call_with_config(PseudoCubeLifting, "model.image_lifting", origin, cell_size, **cfg)
     rgb_lifting = None
     if rgb:
         rgb_lifting = PseudoCubeLifting(origin, cell_size, heights=lifting.heights.tolist(), reduce="stack",

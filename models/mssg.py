@@ -7,9 +7,9 @@ Topology, each part built from its own ``model.*`` config section:
     commands -> text_encoder (bert | gru) -----------------------------------/
 
 ``forward(batch)`` returns the head maps (``heatmap`` (B, 1, H, W) logits, ``offset``, ``z``, ``size``,
-``rot``), ``loss(outputs, batch)`` applies the criterion given at construction (training.losses; kept
-out of models/ so the model has no training dependency) and ``predict(batch)`` decodes one box per
-command at the heatmap argmax. The score is the softmax probability of that cell over all cells (the
+``rot``), ``loss(outputs, batch)`` applies the criterion that ``training.checkpoint`` attaches (kept out of
+models/, so the runtime has no training dependency) and ``predict(batch)`` decodes one box per command at the
+heatmap argmax (``CenterGridCoder.decode_grounding``, shared with the exported backends). The score is the softmax probability of that cell over all cells (the
 quantity the training loss maximises at the GT cell), so it lies in [0, 1] and the scores of all
 cells of a map sum to 1.
 
@@ -21,6 +21,15 @@ map (logged once). Without the section those keys are accepted and unused.
 With a ``model.attributes`` section (needs the image branch, ``models.attributes``) the image BEV map and the
 command's token features also give every cell an attribute score ("red" against the cell's colour), added
 to the heatmap logit; ``loss`` then gets the commands' attribute labels.
+
+Grouped batches (``models.inputs.collate_grouped``: several commands per cloud, ``cloud_index``): the point and
+image BEV maps are computed once per cloud and gathered per command before the fusion, so one BEV pass serves
+every command of a keyframe; an ungrouped batch is the same with one command per cloud.
+
+With ``model.aux_detection: {weight: w}`` (needs ``data.all_boxes: true``; ``models.detector.AuxDetection``) a
+10-class CenterPoint head on the per-cloud BEV maps is trained on every annotated object in train mode
+(``det_*`` outputs, ``aux_*`` loss parts, ``loss += w * aux_loss``): recognition supervised on the context objects,
+not only the referred one. It is never run by ``predict``.
 """
 from __future__ import annotations
 
@@ -30,19 +39,22 @@ import torch
 from torch import nn
 
 from models.attributes import AttributeGrounding, build_attributes
-from models.bev_backbone import build_bev_backbone
+from models.detector import AuxDetection
 from models.fusion import build_fusion
 from models.heads import CenterGridCoder, build_head
 from models.image_lifting import ImageBEVBranch, build_image_branch
-from models.point_encoders import build_point_encoder
-from models.text_encoders import build_text_encoder, grounding_inputs
+from models.inputs import grounding_inputs, per_command
+from models.registry import call_with_config
+from models.text_encoders import build_text_encoder
+from models.trunk import build_bev_trunk
 from models.wsa import build_wsa
 
 
 class MSSG(nn.Module):
     def __init__(self, point_encoder: nn.Module, bev_backbone: nn.Module, text_encoder: nn.Module, fusion: nn.Module,
                  wsa: nn.Module, head: nn.Module, coder: CenterGridCoder, criterion: Optional[nn.Module] = None,
-                 image_branch: Optional[ImageBEVBranch] = None, attributes: Optional[AttributeGrounding] = None):
+                 image_branch: Optional[ImageBEVBranch] = None, attributes: Optional[AttributeGrounding] = None,
+                 aux_detection: Optional[AuxDetection] = None):
         super().__init__()
         self.point_encoder = point_encoder
         self.bev_backbone = bev_backbone
@@ -53,6 +65,7 @@ class MSSG(nn.Module):
         self.coder = coder
         self.image_branch = image_branch
         self.attributes = attributes
+        self.aux_detection = aux_detection
         self.criterion = criterion
 
     @property
@@ -60,17 +73,24 @@ class MSSG(nn.Module):
         return self.text_encoder.tokenizer
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
-        points, commands = grounding_inputs(batch)
+        # the point and image BEV maps do not depend on the command: once per cloud, then gathered per command
+        points, commands, cloud_index = grounding_inputs(batch)
         bev_maps = [self.bev_backbone(self.point_encoder(points))]
         if self.image_branch is not None:
             bev_maps.append(self.image_branch(batch, bev_maps[0]))
+        aux = {}
+        if self.aux_detection is not None and self.training:
+            aux = self.aux_detection(torch.cat(bev_maps, dim=1))
+        bev_maps = [per_command(m, cloud_index) for m in bev_maps]
         if self.attributes is None:
-            return self.head(self.wsa(self.fusion(bev_maps, self.text_encoder(commands))))
-        text = self.text_encoder.encode(commands)
-        outputs = self.head(self.wsa(self.fusion(bev_maps, text.pooled)))
-        attributes = self.attributes(bev_maps[-1], text.tokens, text.mask)
-        outputs["heatmap"] = outputs["heatmap"] + attributes.pop("attr_score").to(outputs["heatmap"].dtype)
-        outputs.update(attributes)
+            outputs = self.head(self.wsa(self.fusion(bev_maps, self.text_encoder(commands))))
+        else:
+            text = self.text_encoder.encode(commands)
+            outputs = self.head(self.wsa(self.fusion(bev_maps, text.pooled)))
+            attributes = self.attributes(bev_maps[-1], text.tokens, text.mask)
+            outputs["heatmap"] = outputs["heatmap"] + attributes.pop("attr_score").to(outputs["heatmap"].dtype)
+            outputs.update(attributes)
+        outputs.update(aux)
         return outputs
 
     def loss(self, outputs: dict[str, torch.Tensor], batch: dict) -> dict[str, torch.Tensor]:
@@ -80,31 +100,33 @@ class MSSG(nn.Module):
         if "gt_boxes" not in batch:
             raise KeyError("loss needs batch['gt_boxes'] (B, 7); collate adds it when every sample has a box")
         gt = batch["gt_boxes"].to(outputs["heatmap"].device)
+        aux = {}
+        if self.aux_detection is not None:
+            outputs, aux = self.aux_detection.split(outputs)
         if self.attributes is None:
-            return self.criterion(outputs, gt, self.coder)
-        labels = self.attributes.vocabulary.labels(batch["commands"]).to(gt.device)
-        return self.criterion(outputs, gt, self.coder, attribute_labels=labels)
+            result = self.criterion(outputs, gt, self.coder)
+        else:
+            labels = self.attributes.vocabulary.labels(batch["commands"]).to(gt.device)
+            result = self.criterion(outputs, gt, self.coder, attribute_labels=labels)
+        if aux:  # train mode: + weight * the detector's loss on every annotated object of each cloud
+            parts = self.aux_detection.loss(aux, batch, self.coder)
+            result["loss"] = result["loss"] + self.aux_detection.weight * parts["aux_loss"]
+            result.update({k: v.detach() for k, v in parts.items()})
+        return result
 
     @torch.no_grad()
-    def predict(self, batch: dict) -> dict[str, torch.Tensor]:
-        outputs = self.forward(batch)
-        probs = torch.softmax(outputs["heatmap"].flatten(1).float(), dim=1)
-        scores, index = probs.max(dim=1)
-        return {"boxes": self.coder.decode(outputs, index), "scores": scores}
+    def predict(self, batch: dict, logit_bonus: Optional[torch.Tensor] = None) -> dict[str, torch.Tensor]:
+        """``boxes`` (B, 7), ``scores`` (B,), ``index`` (B,): ``CenterGridCoder.decode_grounding`` of the head maps."""
+        return self.coder.decode_grounding(self.forward(batch), logit_bonus)
 
 
 def build_mssg(model_cfg: dict, tokenizer, bert: Optional[nn.Module] = None,
                criterion: Optional[nn.Module] = None) -> MSSG:
     """Assemble MSSG from the ``model`` config section (see each part's module docstring for its keys)."""
-    for section in ("point_encoder", "text_encoder"):
-        if section not in model_cfg:
-            raise ValueError(f"model.{section} is required (got sections {sorted(model_cfg)})")
-    point_encoder = build_point_encoder(model_cfg["point_encoder"])
-    bev_backbone = build_bev_backbone(model_cfg.get("bev_backbone", {}), point_encoder.out_channels)
+    if "text_encoder" not in model_cfg:
+        raise ValueError(f"model.text_encoder is required (got sections {sorted(model_cfg)})")
+    point_encoder, bev_backbone, coder = build_bev_trunk(model_cfg)
     text_encoder = build_text_encoder(model_cfg["text_encoder"], tokenizer, bert)
-    voxelizer = point_encoder.voxelizer
-    stride = point_encoder.stride * bev_backbone.stride
-    coder = CenterGridCoder(voxelizer.point_cloud_range, [v * stride for v in voxelizer.voxel_size[:2]])
     fusion_cfg = model_cfg.get("fusion", {})
     bev_channels = [bev_backbone.out_channels]
     image_branch = None
@@ -118,5 +140,9 @@ def build_mssg(model_cfg: dict, tokenizer, bert: Optional[nn.Module] = None,
                                   image_branch.out_channels, text_encoder.out_channels)
     wsa = build_wsa(model_cfg.get("wsa", {}), fusion.out_channels)
     head = build_head(model_cfg.get("head", {}), fusion.out_channels)
+    aux_detection = None
+    if model_cfg.get("aux_detection") is not None:
+        aux_detection = call_with_config(AuxDetection, "model.aux_detection", sum(bev_channels),
+                                         model_cfg.get("head", {}), **model_cfg["aux_detection"])
     return MSSG(point_encoder, bev_backbone, text_encoder, fusion, wsa, head, coder, criterion, image_branch,
-                attributes)
+                attributes, aux_detection)

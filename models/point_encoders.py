@@ -27,6 +27,7 @@ from torch import nn
 import spconv.pytorch as spconv
 
 import models.spconv_cpu  # noqa: F401  (correct multi-threaded CPU kernels for spconv's sparse conv)
+from models.registry import Registry, call_with_config
 
 
 @dataclass
@@ -252,21 +253,17 @@ class PillarEncoder(nn.Module):
         return canvas.view(v.batch_size, ny, nx, -1).permute(0, 3, 1, 2).contiguous()
 
 
-POINT_ENCODERS = {"voxelnet": VoxelNetEncoder, "pillars": PillarEncoder}
+POINT_ENCODERS = Registry("model.point_encoder")
+POINT_ENCODERS.register("voxelnet", VoxelNetEncoder)
+POINT_ENCODERS.register("pillars", PillarEncoder)
 _VOXELIZER_KEYS = ("point_cloud_range", "voxel_size", "max_points_per_voxel", "point_channels", "intensity_scale")
 
 
 def build_point_encoder(cfg: dict) -> nn.Module:
-    """``model.point_encoder`` -> encoder with ``out_channels``, ``stride`` and ``bev_shape`` attributes."""
-    cfg = dict(cfg)
-    kind = cfg.pop("type", None)
-    if kind not in POINT_ENCODERS:
-        raise ValueError(f"model.point_encoder.type must be one of {sorted(POINT_ENCODERS)}, got {kind!r}")
-    for key in ("point_cloud_range", "voxel_size"):
-        if key not in cfg:
-            raise ValueError(f"model.point_encoder.{key} is required")
-    voxelizer = Voxelizer(**{k: cfg.pop(k) for k in _VOXELIZER_KEYS if k in cfg})
-    try:
-        return POINT_ENCODERS[kind](voxelizer, **cfg)
-    except TypeError as e:
-        raise ValueError(f"model.point_encoder ({kind}): {e}") from None
+    """``model.point_encoder`` -> encoder with ``out_channels``, ``stride`` and ``bev_shape`` attributes.
+    The voxelizer's keys (``_VOXELIZER_KEYS``) build the :class:`Voxelizer` the encoder is given."""
+    kind = POINT_ENCODERS.type_of(cfg)
+    encoder_cfg = {k: v for k, v in cfg.items() if k not in _VOXELIZER_KEYS}
+    voxelizer = call_with_config(Voxelizer, f"model.point_encoder ({kind})",
+                                 **{k: cfg[k] for k in _VOXELIZER_KEYS if k in cfg})
+    return POINT_ENCODERS.build(encoder_cfg, voxelizer)

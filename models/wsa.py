@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from models.registry import Registry
+
 
 class WindowAttention(nn.Module):
     def __init__(self, dim: int, num_heads: int, window_size: int):
@@ -82,9 +84,11 @@ class WSA(nn.Module):
     """A stack of WSA blocks on a (B, C, H, W) map, run channels-last inside (LayerNorm and the linear
     layers act per cell), so the only layout copy is the one at the entry."""
 
-    def __init__(self, channels: int, num_blocks: int = 2, **block_cfg):
+    def __init__(self, channels: int, num_blocks: int = 2, num_heads: int = 4, window_size: int = 9,
+                 mlp_ratio: float = 2.0, mlp_conv: str = "depthwise"):
         super().__init__()
-        self.blocks = nn.ModuleList([WSABlock(channels, **block_cfg) for _ in range(int(num_blocks))])
+        self.blocks = nn.ModuleList([WSABlock(channels, num_heads, window_size, mlp_ratio, mlp_conv)
+                                     for _ in range(int(num_blocks))])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = x.permute(0, 2, 3, 1).contiguous()
@@ -93,8 +97,9 @@ class WSA(nn.Module):
         return y.permute(0, 3, 1, 2)  # logical (B, C, H, W) in channels-last memory, which convs accept
 
 
+WSA_STACKS = Registry("model.wsa", default="window")
+WSA_STACKS.register("window", WSA)
+
+
 def build_wsa(cfg: dict, channels: int) -> WSA:
-    try:
-        return WSA(channels, **cfg)
-    except TypeError as e:
-        raise ValueError(f"model.wsa: {e}") from None
+    return WSA_STACKS.build(cfg, channels)

@@ -47,7 +47,7 @@ def sim_bag(sim_dataroot, tmp_path_factory):
 
 
 def test_make_bag_matches_the_loader(sim_bag, sim_dataroot):
-    from training.dataset import Talk2CarDataset
+    from training.data.nuscenes import Talk2CarDataset
     from training.inference import annotation_record
 
     out, commands, summary = sim_bag
@@ -70,7 +70,7 @@ def test_make_bag_matches_the_loader(sim_bag, sim_dataroot):
         assert messages.stamp_to_ns(cloud.header.stamp) == sample.timestamp * 1000
         np.testing.assert_array_equal(cloud_to_array(cloud), sample.points)
         # The extrinsic and camera_info give the node the loader's own frustum filter.
-        from training.dataset import front_camera_mask
+        from models.inputs import front_camera_mask
 
         extrinsic = np.asarray(by_topic[bags.EXTRINSIC_TOPIC][i][1].data).reshape(4, 4)
         info = by_topic[bags.CAMERA_INFO_TOPIC][i][1]

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from training.checkpoint import (build_model, default_text_encoder_path, load_model, load_training_state, save_model,
-                                 save_training_state)
+from models.checkpoint import default_text_encoder_path, load_model
+from training.checkpoint import attach_loss, build_model, load_training_state, save_model, save_training_state
 
 torch.set_num_threads(2)
 
@@ -87,8 +87,10 @@ def test_round_trip_gives_identical_predictions(tmp_path, text_type):
     expected, got = model.predict(data), loaded.predict(data)
     torch.testing.assert_close(got["boxes"], expected["boxes"], rtol=0, atol=0)
     torch.testing.assert_close(got["scores"], expected["scores"], rtol=0, atol=0)
-    # the loaded model trains too (it carries its loss)
-    loaded.train()
+    # the runtime load carries no loss (the node needs none); training attaches it to a loaded model too
+    with pytest.raises(RuntimeError, match="without a criterion"):
+        loaded.loss(loaded(data), data)
+    attach_loss(loaded, cfg).train()
     assert torch.isfinite(loaded.loss(loaded(data), data)["loss"])
 
 

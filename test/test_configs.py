@@ -16,7 +16,7 @@ import torch
 
 from training.checkpoint import build_model
 from training.config import CONFIG_DIR, load_config
-from training.sample import GroundingSample, collate
+from models.inputs import GroundingSample, collate
 
 # top-level configs only: the pieces they compose live in training/configs/_base_/{models,data,schedules}
 CONFIGS = sorted(p.name for p in CONFIG_DIR.glob("*.yaml"))

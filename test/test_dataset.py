@@ -18,11 +18,11 @@ from nuscenes.utils.geometry_utils import view_points
 from pyquaternion import Quaternion
 
 from models.boxes import normalize_angle, points_in_boxes
-from training.classes import SUPER_CLASSES
-from training.dataset import (GlobalScaleTranslate, Talk2CarDataset, find_version, front_camera_mask,
-                              lidar_box_both_ways, load_nuscenes, read_lidar_points)
-from training.sample import GroundingSample, collate
-from training.talk2car import load_commands
+from models.classes import SUPER_CLASSES
+from models.inputs import GroundingSample, collate, front_camera_mask
+from training.data.augment import GlobalScaleTranslate
+from training.data.nuscenes import Talk2CarDataset, find_version, lidar_box_both_ways, load_nuscenes, read_lidar_points
+from training.data.talk2car import load_commands
 
 REPO = Path(__file__).resolve().parents[1]
 ANNOTATION_KEYS = {"command_token", "command", "category", "center", "size", "yaw", "tags"}

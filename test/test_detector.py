@@ -9,10 +9,11 @@ import pytest
 import torch
 
 from models.boxes import bev_iou, from_nuscenes_box
-from models.detector import CIRCLE_NMS_DIST2, DETECTION_CLASSES, circle_nms
+from models.checkpoint import load_model
+from models.classes import SUPER_CLASSES
+from models.detector import CIRCLE_NMS_DIST2, circle_nms
 from models.heads import CenterGridCoder
-from training.checkpoint import build_model, load_model, save_model
-from training.classes import SUPER_CLASSES
+from training.checkpoint import build_model, save_model
 from training.config import load_config
 from training.losses import centernet_focal_loss, gaussian_radius, heatmap_targets
 
@@ -37,7 +38,6 @@ def tiny_config(**decode) -> dict:
 
 
 def test_class_order_and_nms_table_follow_super_classes():
-    assert DETECTION_CLASSES == SUPER_CLASSES
     assert tuple(CIRCLE_NMS_DIST2) == SUPER_CLASSES
 
 
@@ -143,9 +143,10 @@ def test_decode_returns_hand_set_peaks_in_score_order_with_nms():
 def test_all_boxes_are_the_devkits_lidar_frame_annotations(sim_dataroot):
     from nuscenes.utils.geometry_utils import BoxVisibility
 
+    from models.inputs import collate
     from training.classes import to_super_class
-    from training.dataset import GlobalScaleTranslate, Talk2CarDataset
-    from training.sample import collate
+    from training.data.augment import GlobalScaleTranslate
+    from training.data.nuscenes import Talk2CarDataset
 
     commands = sim_dataroot / "talk2car" / "train_commands.json"
     full = Talk2CarDataset(sim_dataroot, commands, front_camera_filter=False, with_all_boxes=True,
@@ -183,8 +184,8 @@ def learning_config() -> dict:
 
 
 def test_overfits_four_sim_keyframes_so_proposals_cover_every_object(sim_dataroot):
-    from training.dataset import Talk2CarDataset
-    from training.sample import collate
+    from models.inputs import collate
+    from training.data.nuscenes import Talk2CarDataset
 
     torch.manual_seed(0)
     dataset = Talk2CarDataset(sim_dataroot, sim_dataroot / "talk2car" / "train_commands.json", with_all_boxes=True,
@@ -300,7 +301,7 @@ class GroundTruthDetector:
 
 
 def test_detection_eval_gives_ap_one_to_the_ground_truth(sim_dataroot):
-    from training.dataset import Talk2CarDataset
+    from training.data.nuscenes import Talk2CarDataset
     from training.detection_eval import evaluate_detector
 
     dataset = Talk2CarDataset(sim_dataroot, sim_dataroot / "talk2car" / "val_commands.json", with_all_boxes=True)
@@ -315,7 +316,7 @@ def test_proposals_cli_writes_k_boxes_per_command_and_gbd_stays_under_its_upper_
     import json
 
     from training import annotations, proposals
-    from training.dataset import Talk2CarDataset
+    from training.data.nuscenes import Talk2CarDataset
     from training.inference import predict_dataset
     from training.metrics import evaluate_predictions, upper_bound
 
@@ -351,8 +352,8 @@ def test_detector_with_image_branch_reads_the_image_and_round_trips(sim_dataroot
     """Table 4's detector + Img: the lifted CAM_FRONT map is concatenated before the head (and GBD's RoI
     pooling sees the wider map); without an image the branch gives zeros, as MSSG + Img does."""
     from models.gbd import GBD
-    from training.data_setup import build_dataset
-    from training.sample import collate
+    from models.inputs import collate
+    from training.data.builder import build_dataset
 
     config = load_config("detector_img_sim.yaml", [f"data.dataroot={sim_dataroot}"])
     model = build_model(config).eval()

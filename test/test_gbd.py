@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from models.boxes import bev_iou_paired
+from models.checkpoint import load_model
 from models.gbd import bilinear_bev_sample, roi_points
-from training.checkpoint import build_model, load_model, save_model
+from training.checkpoint import build_model, save_model
 from training.losses import GBDLoss
 
 torch.set_num_threads(2)
@@ -112,8 +113,9 @@ def test_overfits_eight_sim_samples_and_language_picks_the_proposal(sim_dataroot
     """Proposals = every annotated object of the keyframe (a perfect detector): the matching must learn,
     from the language, which of them each of two commands on the same keyframe refers to."""
     from test_models import two_commands_per_keyframe
-    from training.dataset import Talk2CarDataset
-    from training.sample import collate
+
+    from models.inputs import collate
+    from training.data.nuscenes import Talk2CarDataset
 
     torch.manual_seed(0)
     dataset = Talk2CarDataset(sim_dataroot, sim_dataroot / "talk2car" / "train_commands.json", with_all_boxes=True)

@@ -1,5 +1,5 @@
 """MSSG + Img: the ResNet image encoder, the pseudo-cube lifting into the point BEV grid (against hand
-projections with training.dataset's own projection code), inverse augmentation, token fusion,
+projections with training.data.nuscenes's own projection code), inverse augmentation, token fusion,
 checkpoints with an image branch, gradients/learning, the grounder core feeding images, and attribute
 grounding (models.attributes: weak colour labels from the command, the cell score, learning)."""
 from __future__ import annotations
@@ -15,11 +15,12 @@ import torch
 import torch.nn.functional as F
 
 from models.attributes import AttributeGrounding, AttributeVocabulary
+from models.checkpoint import load_model
 from models.image_encoder import RESNET_DEPTHS, ResNetImageEncoder, resnet_config
 from models.image_lifting import ImageBEVBranch, PseudoCubeLifting
-from training.checkpoint import build_model, load_model, save_model
-from training.dataset import GlobalScaleTranslate, front_camera_mask, project_to_image
-from training.sample import GroundingSample, collate
+from models.inputs import GroundingSample, collate, front_camera_mask, project_to_image
+from training.checkpoint import build_model, save_model
+from training.data.augment import GlobalScaleTranslate
 
 torch.set_num_threads(2)
 
@@ -44,7 +45,7 @@ def projection(lidar2cam, intrinsic=K, aug=None) -> torch.Tensor:
 
 
 def oracle_pixels(lifting: PseudoCubeLifting, grid, lidar2cam):
-    """Every pseudo point projected with training.dataset.project_to_image: uv (H, W, Z, 2), depth (H, W, Z)."""
+    """Every pseudo point projected with models.inputs.project_to_image: uv (H, W, Z, 2), depth (H, W, Z)."""
     cube = lifting.cube(grid).double().numpy()
     uv, depth = project_to_image(cube.reshape(-1, 3), lidar2cam, K)
     return uv.reshape(*cube.shape[:3], 2), depth.reshape(cube.shape[:3])
@@ -175,7 +176,7 @@ def test_stacked_heights_keep_each_height_and_average_to_the_mean_reduce():
 
 def test_rgb_lifting_gives_the_colour_of_the_pixels_each_height_projects_to():
     """A red patch on a blue image, through the model's branch with ``rgb``: the lifted pixels of each cell and
-    height are the colour a hand projection (training.dataset.project_to_image) finds in the image."""
+    height are the colour a hand projection (models.inputs.project_to_image) finds in the image."""
     torch.manual_seed(0)
     model = build_model(tiny_config(rgb=True, input_scale=1.0)).eval()
     branch = model.image_branch

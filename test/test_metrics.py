@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from test_boxes import shapely_ious
 
+from models.classes import SUPER_CLASSES, class_index
 from training import classes
 from training.metrics import evaluate_predictions, load_json_list, per_command_results, upper_bound
 
@@ -36,11 +37,11 @@ def shifted(a, dx=0.0, dz=0.0, yaw=None):
 # --- classes -------------------------------------------------------------------------------------
 
 def test_super_classes_and_table1_thresholds():
-    assert classes.SUPER_CLASSES == ("car", "truck", "construction_vehicle", "bus", "trailer", "barrier",
-                                     "motorcycle", "bicycle", "pedestrian", "traffic_cone")
+    assert SUPER_CLASSES == ("car", "truck", "construction_vehicle", "bus", "trailer", "barrier",
+                             "motorcycle", "bicycle", "pedestrian", "traffic_cone")
     a, b = classes.IOU_THRESHOLDS["A"], classes.IOU_THRESHOLDS["B"]
-    assert [a[c] for c in classes.SUPER_CLASSES] == [0.5] * 5 + [0.25] * 5
-    assert [b[c] for c in classes.SUPER_CLASSES] == [0.7] * 5 + [0.5, 0.5, 0.5, 0.3, 0.3]
+    assert [a[c] for c in SUPER_CLASSES] == [0.5] * 5 + [0.25] * 5
+    assert [b[c] for c in SUPER_CLASSES] == [0.7] * 5 + [0.5, 0.5, 0.5, 0.3, 0.3]
     assert classes.iou_threshold("bicycle", "B") == 0.5
     with pytest.raises(ValueError, match="unknown super class 'bike'"):
         classes.iou_threshold("bike", "A")
@@ -56,7 +57,7 @@ def test_to_super_class_on_nuscenes_categories():
     # The devkit leaves these out of detection: so does the paper's evaluation.
     assert classes.to_super_class("human.pedestrian.stroller") is None
     assert classes.to_super_class("animal") is None
-    assert classes.class_index("traffic_cone") == 9
+    assert class_index("traffic_cone") == 9
 
 
 # --- evaluate_predictions ------------------------------------------------------------------------
@@ -148,7 +149,7 @@ def test_per_class_class_mean_and_by_tag():
 def test_ap_matches_shapely_oracle_on_random_predictions():
     """AP from noisy predictions equals a direct count with shapely IoUs and Table 1."""
     rng = np.random.default_rng(7)
-    cats = rng.choice(classes.SUPER_CLASSES, 60)
+    cats = rng.choice(SUPER_CLASSES, 60)
     anns, preds, want = [], [], {("bev", t): 0 for t in "AB"} | {("3d", t): 0 for t in "AB"}
     for k, c in enumerate(cats):
         size = rng.uniform(0.5, 5, 3)

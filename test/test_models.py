@@ -354,8 +354,8 @@ def two_commands_per_keyframe(dataset, keyframes=4):
 
 
 def test_overfits_eight_sim_samples_and_language_picks_the_object(sim_dataroot):
-    from training.dataset import Talk2CarDataset
-    from training.sample import collate
+    from models.inputs import collate
+    from training.data.nuscenes import Talk2CarDataset
 
     torch.manual_seed(0)
     dataset = Talk2CarDataset(sim_dataroot, sim_dataroot / "talk2car" / "train_commands.json")

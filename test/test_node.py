@@ -35,7 +35,8 @@ R = messages.rclpy_types()
 def checkpoint(tmp_path_factory):
     import torch
 
-    from training.checkpoint import build_model, load_model, save_model
+    from models.checkpoint import load_model
+    from training.checkpoint import build_model, save_model
 
     torch.set_num_threads(2)
     torch.manual_seed(1)

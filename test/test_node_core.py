@@ -61,7 +61,7 @@ def cloud(points, stamp_ns=1_532_402_927_647_951_000, frame="LIDAR_TOP", fields=
 
 def direct_prediction(model, points, command):
     """What the offline path computes for the same points and command."""
-    from training.sample import GroundingSample, collate
+    from models.inputs import GroundingSample, collate
 
     out = model.predict(collate([GroundingSample(command_token="t", command=command, points=points)]))
     return out["boxes"][0].numpy().astype(np.float64), float(out["scores"][0])
@@ -270,7 +270,7 @@ def test_max_points_subsamples_deterministically_and_warns(model, real_frame, ca
 
 
 def test_front_camera_filter_uses_the_dataset_function(model, real_frame, caplog):
-    from training.dataset import front_camera_mask
+    from models.inputs import front_camera_mask
 
     caplog.set_level(logging.WARNING, logger="lidar_grounding_ros")
     core = make_core(model, front_camera_filter=True)

@@ -72,7 +72,7 @@ def test_points_in_boxes_agree_with_devkit_on_real_boxes(sweep, lidar_boxes):
 
 
 def _project(points, cam):
-    from training.dataset import project_to_image  # the project's own projection, under test
+    from models.inputs import project_to_image  # the project's own projection, under test
 
     return project_to_image(points, np.array(cam["lidar2cam"]), np.array(cam["cam2img"]))
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from pyquaternion import Quaternion
 
-from training.talk2car import Talk2CarFormatError, load_commands, parse_command, split_by_super_class
+from training.data.talk2car import Talk2CarFormatError, load_commands, parse_command, split_by_super_class
 
 
 @pytest.fixture(scope="module")

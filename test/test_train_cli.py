@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from training.checkpoint import load_model
+from models.checkpoint import load_model
 
 TINY = ["--set", "eval.max_commands=8", "--set", "train.log_every=1", "--set", "train.batch_size=2"]
 

@@ -9,8 +9,8 @@ import pytest
 from PIL import Image
 
 from models.boxes import bev_iou_paired, from_openpcdet
-from training.dataset import read_image, read_lidar_points
-from training.sample import GroundingSample
+from models.inputs import GroundingSample
+from training.data.nuscenes import read_image, read_lidar_points
 from training.visualize import CAPTION_HEIGHT, DEFAULT_VIEW, GT_COLOR, PANEL_SIZE, PRED_COLOR, render_sample
 
 REPO = Path(__file__).resolve().parents[1]

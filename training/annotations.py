@@ -11,34 +11,13 @@ dropped (and the count is logged). Only the tables are read, never a point cloud
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import os
-import tempfile
 from pathlib import Path
 
-from training.dataset import Talk2CarDataset, load_nuscenes
-from training.inference import annotation_dict
+from training.data.annotations import build_annotations, write_json_atomic
+from training.data.nuscenes import Talk2CarDataset, load_nuscenes
 
 log = logging.getLogger("training.annotations")
-
-
-def build_annotations(dataset: Talk2CarDataset) -> list[dict]:
-    """ANN.json records of every (kept) command of a dataset, from its resolved LiDAR-frame boxes."""
-    return [annotation_dict(c.command_token, c.command, category, box, c.tags)
-            for c, box, category in zip(dataset.commands, dataset.boxes, dataset.categories)]
-
-
-def write_json_atomic(records, out: Path) -> None:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(records, f, indent=1)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def main(argv=None) -> int:

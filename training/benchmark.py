@@ -68,10 +68,11 @@ def time_one(config_name: str, checkpoint: str | None, runs: int, warmup: int, t
     """Body of one row (runs inside its own subprocess)."""
     import torch
 
-    from training.checkpoint import build_model, load_model
+    from models.checkpoint import load_model
+    from training.checkpoint import build_model
     from training.config import load_config
-    from training.dataset import front_camera_mask
-    from training.sample import GroundingSample, collate
+    from models.inputs import front_camera_mask
+    from models.inputs import GroundingSample, collate
 
     torch.set_num_threads(threads)
     frame = load_real_frame(samples_dir())

@@ -1,25 +1,14 @@
-"""The 10 nuScenes detection super classes and the paper's IoU thresholds (MSSG, Table 1).
+"""nuScenes category -> detection super class, and the paper's IoU thresholds (MSSG, Table 1).
 
-The paper merges Talk2Car's fine-grained nuScenes categories into the detection super classes
-"following the nuScenes detection task", so the mapping is the devkit's own.
+The classes themselves (``SUPER_CLASSES``, ``class_index``) are the models' (``models.classes``). The paper
+merges Talk2Car's fine-grained nuScenes categories into the detection super classes "following the
+nuScenes detection task", so the mapping is the devkit's own.
 """
 from __future__ import annotations
 
 from nuscenes.eval.detection.utils import category_to_detection_name
 
-# Index order of every class heatmap / class id in the project.
-SUPER_CLASSES = (
-    "car",
-    "truck",
-    "construction_vehicle",
-    "bus",
-    "trailer",
-    "barrier",
-    "motorcycle",
-    "bicycle",
-    "pedestrian",
-    "traffic_cone",
-)
+from models.classes import class_index
 
 _VEHICLES = ("car", "truck", "construction_vehicle", "bus", "trailer")
 
@@ -39,14 +28,6 @@ def to_super_class(category_name: str) -> str | None:
     if not isinstance(category_name, str):
         raise TypeError(f"category_name must be a str, got {type(category_name).__name__}")
     return category_to_detection_name(category_name)
-
-
-def class_index(super_class: str) -> int:
-    """Position of a super class in SUPER_CLASSES (the heatmap channel)."""
-    try:
-        return SUPER_CLASSES.index(super_class)
-    except ValueError:
-        raise ValueError(f"unknown super class {super_class!r}; expected one of {', '.join(SUPER_CLASSES)}") from None
 
 
 def iou_threshold(super_class: str, iou_type: str) -> float:

@@ -34,11 +34,11 @@ from pyquaternion import Quaternion
 from tqdm import tqdm
 
 from models.boxes import to_nuscenes_box
-from training.classes import SUPER_CLASSES
-from training.dataset import _global_from_sensor, front_camera_mask
+from models.classes import SUPER_CLASSES
+from models.inputs import collate, front_camera_mask
+from training.data.nuscenes import _global_from_sensor
 from training.metrics import write_json
 from training.proposals import add_detector_data_args, load_detector_and_dataset
-from training.sample import collate
 
 log = logging.getLogger("training.detection_eval")
 

@@ -4,6 +4,10 @@
     python -m training.evaluate --checkpoint MODEL_DIR --dataroot D [--version V] --split val [--commands F]
         [--shuffle-commands] --json OUT [--predictions-out P.json]
 
+``--split dev`` is the dev split a checkpoint's config carves from train (``data.dev_fraction``), exactly the
+commands training selected the checkpoint on. The --json result holds ``per_command`` too (one row per
+command: token, category, tags, IoUs, correct at A/B), which ``training.report`` pairs across runs.
+
 The scoring itself lives in training/metrics.py (pure functions); this module only reads files,
 prints the tables and writes the JSON, so other modes (e.g. scoring a checkpoint) can reuse
 `report` and add their own argument group to `build_parser`.
@@ -19,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from training.classes import IOU_THRESHOLDS
-from training.metrics import evaluate_predictions, format_tables, load_json_list, write_json
+from training.metrics import format_tables, load_json_list, per_command_results, summarize, write_json
 
 log = logging.getLogger("training.evaluate")
 
@@ -51,7 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
     ckpt.add_argument("--checkpoint", metavar="MODEL_DIR", help="checkpoint directory (config.json + model.safetensors)")
     ckpt.add_argument("--dataroot", help="nuScenes-format dataroot")
     ckpt.add_argument("--version", help="dataset version (default: the single v1.0-* folder in the dataroot)")
-    ckpt.add_argument("--split", default="val", help="command split: reads DATAROOT/talk2car/SPLIT_commands.json")
+    ckpt.add_argument("--split", default="val",
+                      help="command split: train, val, test (DATAROOT/talk2car/SPLIT_commands.json) or dev (the "
+                           "scenes of the train commands that the checkpoint's data.dev_fraction holds out for "
+                           "checkpoint selection)")
     ckpt.add_argument("--commands", metavar="F", help="another Talk2Car-format command file on the same dataroot")
     ckpt.add_argument("--shuffle-commands", action="store_true",
                       help="language ablation: permute the commands among the split's samples before grounding")
@@ -87,8 +94,8 @@ def evaluate_checkpoint(args) -> dict:
     """Ground every command of a split with a checkpoint and score it."""
     import torch
 
-    from training.checkpoint import load_model
-    from training.data_setup import build_dataset
+    from models.checkpoint import load_model
+    from training.data.builder import build_dataset
     from training.inference import predict_dataset
 
     model = load_model(args.checkpoint, device=args.device)
@@ -105,7 +112,9 @@ def evaluate_checkpoint(args) -> dict:
     if args.predictions_out:
         write_json(predictions, args.predictions_out)
         log.info("wrote %d predictions to %s", len(predictions), args.predictions_out)
-    return evaluate_predictions(predictions, annotations)
+    rows = per_command_results(predictions, annotations)
+    return {**summarize(rows), "split": args.split, "shuffled_commands": bool(args.shuffle_commands),
+            "per_command": rows}
 
 
 def main(argv=None) -> int:
@@ -129,9 +138,9 @@ def _main(argv=None) -> int:
         parser.error("give --checkpoint MODEL_DIR --dataroot D, or both --predictions P.json and --annotations ANN.json")
     predictions = load_json_list(args.predictions, "predictions")
     annotations = load_json_list(args.annotations, "annotations")
-    result = evaluate_predictions(predictions, annotations, prediction_source=args.predictions,
-                                  annotation_source=args.annotations)
-    report(result, args.json)
+    rows = per_command_results(predictions, annotations, prediction_source=args.predictions,
+                               annotation_source=args.annotations)
+    report({**summarize(rows), "per_command": rows}, args.json)
     return 0
 
 

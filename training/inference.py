@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from training.sample import GroundingSample, collate
+from models.inputs import GroundingSample, collate
 
 
 def box_record(token: str, box: Sequence[float], score: float | None = None) -> dict:

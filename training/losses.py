@@ -31,6 +31,7 @@ from torch import nn
 
 from models.boxes import bev_iou_paired
 from models.heads import REGRESSION_CHANNELS, CenterGridCoder
+from models.registry import Registry
 from training.classes import iou_threshold
 
 
@@ -127,13 +128,6 @@ def attribute_losses(outputs: dict[str, torch.Tensor], labels: torch.Tensor, tar
     accuracy = (at_target.argmax(1) == labels[named]).float().mean()
     return {"loss_attr_text": loss_text, "loss_attr_image": loss_image, "attr_image_accuracy": accuracy,
             "num_attr_named": named.sum().float()}
-
-
-def build_loss(cfg: Optional[dict]) -> GroundingLoss:
-    try:
-        return GroundingLoss(**(cfg or {}))
-    except TypeError as e:
-        raise ValueError(f"model.loss: {e}") from None
 
 
 # ------------------------------------------------------------------------------ detector (CenterPoint)
@@ -247,13 +241,6 @@ class DetectionLoss(nn.Module):
                 "num_outside": torch.tensor(float(len(valid) - num_objects), device=device)}
 
 
-def build_detection_loss(cfg: Optional[dict]) -> DetectionLoss:
-    try:
-        return DetectionLoss(**(cfg or {}))
-    except TypeError as e:
-        raise ValueError(f"model.loss: {e}") from None
-
-
 # ------------------------------------------------------------------------------ grounding by detection
 
 
@@ -288,7 +275,8 @@ class GBDLoss(nn.Module):
         return result
 
 
-def build_gbd_loss(cfg: Optional[dict]) -> GBDLoss:
-    if cfg:
-        raise ValueError(f"model.loss: the GBD loss has no options, got {sorted(cfg)}")
-    return GBDLoss()
+# model.type -> its training loss, built from the model.loss keys (training.checkpoint.build_model attaches it)
+LOSSES = Registry("model.loss")
+LOSSES.register("mssg", GroundingLoss)
+LOSSES.register("detector", DetectionLoss)
+LOSSES.register("gbd", GBDLoss)

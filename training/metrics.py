@@ -22,7 +22,8 @@ import numpy as np
 import torch
 
 from models.boxes import bev_iou_paired, iou3d_paired
-from training.classes import IOU_THRESHOLDS, IOU_TYPES, SUPER_CLASSES
+from models.classes import SUPER_CLASSES
+from training.classes import IOU_THRESHOLDS, IOU_TYPES
 
 log = logging.getLogger(__name__)
 

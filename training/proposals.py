@@ -22,11 +22,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from training.checkpoint import load_config_of, load_model
-from training.data_setup import build_dataset
+from models.checkpoint import load_config_of, load_model
+from training.data.builder import build_dataset
 from training.inference import box_record
 from training.metrics import write_json
-from training.sample import collate
+from models.inputs import collate
 
 log = logging.getLogger("training.proposals")
 

@@ -3,9 +3,13 @@
     python -m training.train --config mssg_sim.yaml --out runs/mssg
     torchrun --nproc_per_node=2 -m training.train --config mssg_sim.yaml --out runs/mssg
 
-Writes RUN/metrics.jsonl (one JSON record per log step and per evaluation), RUN/model/ (the best
-checkpoint by val BEV AP@A: config.json + model.safetensors) and RUN/last/ (the latest checkpoint plus
-optimizer/scheduler/step state, so --resume continues at the step where a killed run stopped).
+Writes RUN/metrics.jsonl (one JSON record per log step and per evaluation), RUN/model/ (config.json +
+model.safetensors: the last checkpoint, or with ``data.dev_fraction`` the best by BEV AP@A on the dev split,
+scene-disjoint from train and never val) and RUN/last/ (the latest checkpoint plus optimizer/scheduler/step
+state, so --resume continues at the step where a killed run stopped). Once RUN/model is fixed it is evaluated
+on val, once: the last ``eval`` record (``"split": "val"``), RUN/val.json (the training.evaluate --json result,
+with ``per_command``) and RUN/val_predictions.json. Periodic evaluations (``train.eval_every_epochs``) run on
+dev and need ``data.dev_fraction``.
 """
 from __future__ import annotations
 
@@ -22,14 +26,15 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from models.inputs import collate, collate_grouped
 from training import distributed as dist_utils
-from training.checkpoint import (build_model, load_training_state, read_training_extra, save_model,
-                                 save_training_state)
+from models.checkpoint import load_weights
+from training.checkpoint import build_model, load_training_state, read_training_extra, save_model, save_training_state
 from training.config import load_config
-from training.data_setup import build_datasets
+from training.data.builder import build_training_splits
+from training.data.grouped import grouped_epoch_batches, keyframe_groups, load_group
 from training.inference import predict_dataset
-from training.metrics import evaluate_predictions, format_tables
-from training.sample import collate
+from training.metrics import format_tables, per_command_results, summarize, write_json
 
 log = logging.getLogger("training.train")
 # per-step loss counts summed over the run and logged as KEY_total (GBD: samples without a proposal above the
@@ -41,8 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m training.train",
         description="Train a LiDAR grounding model (MSSG, GBD, detector) from a YAML config. The config composes "
-                    "with _base_ and any key can be overridden with --set. Evaluates on val at the end (and every "
-                    "train.eval_every_epochs epochs), keeps the best model by val BEV AP@A in RUN/model/ and the "
+                    "with _base_ and any key can be overridden with --set. RUN/model/ is the last checkpoint, or "
+                    "with data.dev_fraction the best by BEV AP@A on the dev split (scene-disjoint, carved from "
+                    "train; evaluated every train.eval_every_epochs epochs and at the end), never selected on val; "
+                    "it is then evaluated on val once (RUN/val.json, RUN/val_predictions.json); the "
                     "latest state in RUN/last/ for --resume.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--config", required=True, help="config YAML: a path or a name in training/configs (mssg_sim.yaml)")
@@ -177,13 +184,27 @@ def resume_state(state_dir: Path, model, optimizer, scheduler, total_steps: int)
     return state
 
 
-def run_evaluation(model, dataset, config: dict, device: str, progress: bool) -> dict:
+def evaluate_split(model, dataset, config: dict, device: str, progress: bool, split: str = "dev"):
+    """(result, predictions, per-command rows) of a model on one split (``eval.max_commands`` caps it)."""
     eval_cfg = config.get("eval", {})
     limit = eval_cfg.get("max_commands")
     indices = list(range(len(dataset)))[:limit] if limit else None
     predictions, annotations = predict_dataset(model, dataset, batch_size=int(eval_cfg.get("batch_size", 4)),
-                                               device=device, indices=indices, progress=progress, desc="eval val")
-    return evaluate_predictions(predictions, annotations)
+                                               device=device, indices=indices, progress=progress, desc=f"eval {split}")
+    rows = per_command_results(predictions, annotations)
+    return summarize(rows), predictions, rows
+
+
+def run_evaluation(model, dataset, config: dict, device: str, progress: bool, split: str = "dev") -> dict:
+    return evaluate_split(model, dataset, config, device, progress, split)[0]
+
+
+def check_selection(config: dict, dev_set) -> None:
+    """Periodic evaluations select the checkpoint, so they need a dev split: val is never a selection set."""
+    if int(config.get("train", {}).get("eval_every_epochs", 0) or 0) and dev_set is None:
+        raise ValueError("train.eval_every_epochs > 0 needs data.dev_fraction > 0: checkpoints are selected on a "
+                         "dev split carved from train, never on val (set e.g. --set data.dev_fraction=0.1, or "
+                         "train.eval_every_epochs=0 to keep the last checkpoint)")
 
 
 def train(args) -> dict:
@@ -201,10 +222,27 @@ def train(args) -> dict:
     seed = int(train_cfg.get("seed", 0))
     torch.manual_seed(seed + info.rank)
 
-    train_set, val_set = build_datasets(config, dataroot=args.dataroot, version=args.version)
+    train_set, dev_set, val_set = build_training_splits(config, dataroot=args.dataroot, version=args.version)
+    check_selection(config, dev_set)
     batch_size = int(train_cfg.get("batch_size", 4))
     epochs = int(train_cfg.get("epochs", 20))
-    steps_per_epoch = len(epoch_batches(len(train_set), batch_size, 0, seed, info.rank, info.world_size))
+    # train.group_by_keyframe: a step = batch_size keyframes with all their commands (training.data.grouped)
+    groups = keyframe_groups(train_set) if train_cfg.get("group_by_keyframe", False) else None
+    if groups is not None and info.world_size > 1:
+        raise ValueError("train.group_by_keyframe does not shard over ranks yet; train on one process")
+    max_commands = train_cfg.get("max_commands_per_step")
+
+    def batches_of(epoch: int) -> list:
+        if groups is not None:
+            return grouped_epoch_batches(groups, batch_size, epoch, seed, int(max_commands) if max_commands else None)
+        return epoch_batches(len(train_set), batch_size, epoch, seed, info.rank, info.world_size)
+
+    def load_batch(item: list) -> dict:
+        if groups is not None:
+            return collate_grouped([load_group(train_set, g) for g in item], device=device)
+        return collate([train_set[i] for i in item], device=device)
+
+    steps_per_epoch = len(batches_of(0))
     if steps_per_epoch == 0:
         raise ValueError(f"the train split has {len(train_set)} commands, fewer than one batch of {batch_size}")
     total_steps = epochs * steps_per_epoch
@@ -220,13 +258,14 @@ def train(args) -> dict:
         if args.init_only:
             config["provenance"]["init_only"] = list(args.init_only)
     optimizer, scheduler = build_optimizer(train_cfg, model, total_steps)
-    step, best = 0, -math.inf
+    step, best, best_step = 0, -math.inf, None
     counted: dict[str, float] = {}
     if args.resume:
         if not (out / "last" / "model.safetensors").is_file():
             raise FileNotFoundError(f"--resume: no checkpoint in {out / 'last'}")
         state = resume_state(out / "last", model, optimizer, scheduler, total_steps)
         step, best = int(state["step"]), float(state.get("best", -math.inf))
+        best_step = state.get("best_step")
         counted = {k: float(v) for k, v in state.get("counted", {}).items()}
         log.info("resumed from %s at step %d", out / "last", step)
     ddp_model = torch.nn.parallel.DistributedDataParallel(model) if info.enabled else model
@@ -240,18 +279,23 @@ def train(args) -> dict:
     def save_last() -> None:
         if info.is_main:
             save_training_state(out / "last", model, config, optimizer, scheduler,
-                                {"step": step, "best": best, "total_steps": total_steps, "counted": counted})
+                                {"step": step, "best": best, "best_step": best_step, "total_steps": total_steps,
+                                 "counted": counted})
 
     def evaluate_and_keep_best(epoch: int) -> dict:
-        nonlocal best
+        """Selection: BEV AP@A on the dev split (never val); without one, RUN/model is the last checkpoint."""
+        nonlocal best, best_step
         result = {}
-        if info.is_main:
-            result = run_evaluation(model, val_set, config, device, progress)
-            metrics.write({"type": "eval", "step": step, "epoch": epoch, "split": "val", **result})
+        if info.is_main and dev_set is None:
+            save_model(model, config, out / "model")
+            best_step = step
+        elif info.is_main:
+            result = run_evaluation(model, dev_set, config, device, progress, "dev")
+            metrics.write({"type": "eval", "step": step, "epoch": epoch, "split": "dev", **result})
             if result["bev_ap"]["A"] > best or not (out / "model" / "model.safetensors").is_file():
-                best = max(best, result["bev_ap"]["A"])
+                best, best_step = max(best, result["bev_ap"]["A"]), step
                 save_model(model, config, out / "model")
-            log.info("step %d val BEV AP@A %.2f (best %.2f)", step, result["bev_ap"]["A"], best)
+            log.info("step %d dev BEV AP@A %.2f (best %.2f at step %s)", step, result["bev_ap"]["A"], best, best_step)
         model.train()
         dist_utils.barrier(info)
         return result
@@ -259,15 +303,15 @@ def train(args) -> dict:
     model.train()
     start_epoch = step // steps_per_epoch
     bar = tqdm(total=total_steps, initial=step, desc="train", unit="step", disable=not progress, dynamic_ncols=True)
-    t0 = time.time()
+    t0, c0 = time.time(), time.process_time()  # cpu_s: this process's CPU time, comparable on a shared machine
     result: dict = {}
     for epoch in range(start_epoch, epochs):
         if step >= total_steps:
             break
-        batches = epoch_batches(len(train_set), batch_size, epoch, seed, info.rank, info.world_size)
+        batches = batches_of(epoch)
         train_set.set_epoch(epoch)  # augmentation draws depend on (seed, epoch, index): resume replays them
         for batch_indices in batches[step - epoch * steps_per_epoch:]:
-            batch = collate([train_set[i] for i in batch_indices], device=device)
+            batch = load_batch(batch_indices)
             outputs = ddp_model(batch)
             losses = model.loss(outputs, batch)
             optimizer.zero_grad(set_to_none=True)
@@ -276,6 +320,7 @@ def train(args) -> dict:
             optimizer.step()
             scheduler.step()
             step += 1
+            counted["num_commands"] = counted.get("num_commands", 0.0) + len(batch["commands"])  # commands seen
             for key in COUNTED_LOSS_KEYS:  # samples the loss skipped on this rank, kept across --resume
                 if key in losses:
                     counted[key] = counted.get(key, 0.0) + float(losses[key])
@@ -285,7 +330,7 @@ def train(args) -> dict:
                 record.update({f"{k}_total": dist_utils.all_reduce_mean(v, info, device) * info.world_size
                                for k, v in counted.items()})
                 record.update(type="train", step=step, epoch=epoch, lr=scheduler.get_last_lr()[0],
-                              elapsed_s=round(time.time() - t0, 2))
+                              elapsed_s=round(time.time() - t0, 2), cpu_s=round(time.process_time() - c0, 2))
                 metrics.write(record)
                 bar.set_postfix(loss=f"{record['loss']:.3f}", lr=f"{record['lr']:.2e}")
             bar.update(1)
@@ -298,14 +343,28 @@ def train(args) -> dict:
             evaluate_and_keep_best(epoch)
     bar.close()
     for key, value in counted.items():
+        if key not in COUNTED_LOSS_KEYS:
+            continue
         total = dist_utils.all_reduce_mean(value, info, device) * info.world_size
         log.info("%d training samples skipped by the loss (%s: GT centre outside the grid, or for GBD no proposal "
                  "above the class's Type A threshold)", round(total), key)
     save_last()
-    result = evaluate_and_keep_best(step // steps_per_epoch)
-    if info.is_main:
+    evaluate_and_keep_best(step // steps_per_epoch)
+    result = {}
+    if info.is_main:  # RUN/model is fixed now: evaluate it on val, once
+        selected = "last" if dev_set is None else "best_dev"
+        if best_step != step:
+            load_weights(model, out / "model" / "model.safetensors")
+        result, predictions, rows = evaluate_split(model, val_set, config, device, progress, "val")
+        metrics.write({"type": "eval", "step": best_step, "epoch": step // steps_per_epoch, "split": "val",
+                       "model": selected, **result})
+        write_json({**result, "split": "val", "step": best_step, "model": selected, "per_command": rows},
+                   out / "val.json")
+        write_json(predictions, out / "val_predictions.json")
         print(format_tables(result))
-        print(f"best model (val BEV AP@A {best:.2f}): {out / 'model'}")
+        how = "last checkpoint" if dev_set is None else f"best on dev, BEV AP@A {best:.2f}"
+        print(f"model (step {best_step}, {how}; val BEV AP@A {result['bev_ap']['A']:.2f}): {out / 'model'}")
+    dist_utils.barrier(info)
     dist_utils.shutdown(info)
     return result
 

@@ -24,9 +24,9 @@ from PIL import Image, ImageDraw, ImageFont
 from tqdm import tqdm
 
 from models.boxes import bev_corners, bev_iou_paired, corners
-from training.dataset import Talk2CarDataset, load_nuscenes, read_image
-from training.sample import GroundingSample
-from training.talk2car import load_commands
+from models.inputs import GroundingSample
+from training.data.nuscenes import Talk2CarDataset, load_nuscenes, read_image
+from training.data.talk2car import load_commands
 
 log = logging.getLogger("training.visualize")
 

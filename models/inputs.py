@@ -1,8 +1,10 @@
-"""The one sample type that flows from the loader to the model and the evaluator, and its batching.
+"""What every model consumes: the sample type, its batching, the batch check and the camera-frustum filter.
 
-See docs/ARCHITECTURE.md ("The sample"). Everything is in the LiDAR frame of the keyframe; ``aug``
-records the point-cloud augmentation so the image branch can map augmented points back into the
-camera (``lidar2cam @ inv(aug)``).
+This is the models' input contract, so it sits below both the models and the data path: the loader
+(training.data) makes :class:`GroundingSample` s, the ROS node makes them from messages, and both use
+the same :func:`front_camera_mask`. See docs/ARCHITECTURE.md ("The sample"). Everything is in the
+LiDAR frame of the keyframe; ``aug`` records the point-cloud augmentation so the image branch can map
+augmented points back into the camera (``lidar2cam @ inv(aug)``).
 """
 from __future__ import annotations
 
@@ -112,3 +114,79 @@ def collate(samples: Sequence[GroundingSample], device=None) -> dict:
 
 def _stack(arrays, device) -> torch.Tensor:
     return torch.from_numpy(np.stack(arrays).astype(np.float32)).to(device)
+
+
+def collate_grouped(groups: Sequence[Sequence[GroundingSample]], device=None) -> dict:
+    """A grouped batch: several commands per cloud, so the command-free part of a model runs once per cloud.
+
+    Each group is the samples of one cloud (same points, image, calibration, augmentation). Per-cloud keys
+    (``points``, the image keys, ``all_boxes`` / ``all_labels``) come from each group's first sample; per-command
+    keys (``commands``, ``gt_boxes``, ``categories``) from every sample; ``cloud_index`` (B,) long gives each
+    command's cloud. A batch without ``cloud_index`` is the ungrouped format (one command per cloud, in order).
+    """
+    if len(groups) == 0 or any(len(g) == 0 for g in groups):
+        raise ValueError("collate_grouped needs at least one group and no empty group")
+    batch = collate([g[0] for g in groups], device=device)
+    flat = [s for g in groups for s in g]
+    batch["commands"] = [s.command for s in flat]
+    batch.pop("gt_boxes", None), batch.pop("categories", None)
+    if all(s.box is not None for s in flat):
+        batch["gt_boxes"] = torch.from_numpy(np.stack([s.box for s in flat]).astype(np.float32)).to(device)
+    if all(s.category is not None for s in flat):
+        batch["categories"] = [s.category for s in flat]
+    batch["cloud_index"] = torch.tensor([c for c, g in enumerate(groups) for _ in g], dtype=torch.long, device=device)
+    return batch
+
+
+def grounding_inputs(batch: dict) -> tuple[list, list[str], Optional[torch.Tensor]]:
+    """``(points, commands, cloud_index)`` of a grounding batch (MSSG, GBD), checked; ``cloud_index`` is None
+    for an ungrouped batch (one command per cloud)."""
+    points, commands = batch.get("points"), batch.get("commands")
+    if points is None or commands is None:
+        raise KeyError(f"batch needs 'points' and 'commands', got keys {sorted(batch)}")
+    index = batch.get("cloud_index")
+    if index is None:
+        if len(points) != len(commands):
+            raise ValueError(f"batch has {len(points)} point clouds but {len(commands)} commands and no cloud_index")
+        return points, commands, None
+    index = torch.as_tensor(index, dtype=torch.long)
+    if index.shape != (len(commands),):
+        raise ValueError(f"cloud_index must be ({len(commands)},), one per command, got {tuple(index.shape)}")
+    if len(index) and (int(index.min()) < 0 or int(index.max()) >= len(points)):
+        raise ValueError(f"cloud_index must lie in [0, {len(points)}) (the clouds), got {index.tolist()}")
+    return points, commands, index
+
+
+def per_command(tensor: torch.Tensor, cloud_index: Optional[torch.Tensor]) -> torch.Tensor:
+    """A per-cloud tensor (C, ...) -> per-command (B, ...); unchanged for an ungrouped batch."""
+    return tensor if cloud_index is None else tensor[cloud_index.to(tensor.device)]
+
+
+def project_to_image(points: np.ndarray, lidar2cam: np.ndarray, intrinsic: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """LiDAR-frame xyz (N, >=3) -> (pixel uv (N, 2), camera depth (N,)); uv is meaningless where depth <= 0."""
+    xyz = np.asarray(points, dtype=np.float64)[:, :3]
+    cam = xyz @ lidar2cam[:3, :3].T + lidar2cam[:3, 3]
+    depth = cam[:, 2]
+    pix = cam @ np.asarray(intrinsic, dtype=np.float64).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = pix[:, :2] / depth[:, None]
+    return uv, depth
+
+
+def front_camera_mask(points: np.ndarray, lidar2cam: np.ndarray, intrinsic: np.ndarray,
+                      image_size: tuple[int, int]) -> np.ndarray:
+    """Points that project inside the image (width, height) with positive depth: bool (N,).
+
+    One 3x4 projection and no division (u in [0, W) <=> 0 <= u * depth < W * depth for depth > 0):
+    this runs on every sample, so it must cost about as much as reading the file.
+    """
+    intrinsic = np.asarray(intrinsic, dtype=np.float64)
+    if not np.allclose(intrinsic[2], [0.0, 0.0, 1.0]):
+        raise ValueError(f"camera intrinsic must be a pinhole matrix with last row [0, 0, 1], got {intrinsic.tolist()}")
+    projection = intrinsic @ np.asarray(lidar2cam, dtype=np.float64)[:3]  # (3, 4)
+    pix = np.asarray(points)[:, :3] @ projection[:, :3].T
+    pix += projection[:, 3]
+    depth = pix[:, 2]
+    width, height = image_size
+    return ((depth > 0) & (pix[:, 0] >= 0) & (pix[:, 0] < width * depth)
+            & (pix[:, 1] >= 0) & (pix[:, 1] < height * depth))

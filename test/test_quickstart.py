@@ -19,3 +19,59 @@ def test_language_line_reports_the_kept_share_of_bev_ap():
                                               "to 25.0 (25 % kept; the bar is <= 50 %).")
     rows = tag_markdown(shuffled).splitlines()
     assert rows[2].startswith("| class | 4 | 25.0") and rows[3].startswith("| side | 3 | 0.0")
+
+
+def test_main_job_writes_only_under_out_and_leaves_docs_images_alone(tmp_path, monkeypatch):
+    """The quick start's steps are stubbed (files appear as the real tools would write them); what is checked is
+    where the job itself writes: docs/images is untouched unless --readme-pictures is given."""
+    import hashlib
+    import json
+    from pathlib import Path
+
+    import training.gallery
+    import training.quickstart as quickstart
+
+    docs = Path(quickstart.__file__).resolve().parents[1] / "docs" / "images"
+    before = {p.name: hashlib.sha1(p.read_bytes()).hexdigest() for p in docs.glob("*.png")}
+    result = _result(False)
+
+    def fake_step(name, cmd, done=None):
+        if done is not None and not done.exists():
+            done.parent.mkdir(parents=True, exist_ok=True)
+            done.write_text(json.dumps(result) if done.suffix == ".json" else "")
+        return 0.0
+
+    def fake_gallery(dataroot, ann, preds, out, per_side=6, version=None):
+        for side in ("best", "worst"):
+            (out / side).mkdir(parents=True, exist_ok=True)
+            (out / side / "tok.png").write_bytes(b"png " + side.encode())
+        return {"best": ["tok"], "worst": ["tok"]}
+
+    monkeypatch.setattr(quickstart, "run_step", fake_step)
+    monkeypatch.setattr(training.gallery, "write_gallery", fake_gallery)
+    out = tmp_path / "runs" / "quickstart"
+    assert quickstart.main(["--out", str(out)]) == 0
+    assert (out / "table.md").is_file()
+    after = {p.name: hashlib.sha1(p.read_bytes()).hexdigest() for p in docs.glob("*.png")}
+    assert after == before, "the main job must not touch docs/images"
+
+    pictures = tmp_path / "pictures"
+    pictures.mkdir()
+    assert quickstart.main(["--out", str(out), "--readme-pictures", str(pictures)]) == 0
+    assert sorted(p.name for p in pictures.iterdir()) == ["embedded_failure.png", "embedded_success.png"]
+    assert (pictures / "embedded_failure.png").read_bytes() == b"png worst"
+
+
+def test_gallery_refresh_docs_copies_the_first_best_and_worst_case(tmp_path):
+    from training.gallery import refresh_docs
+
+    for side in ("best", "worst"):
+        (tmp_path / "g" / side).mkdir(parents=True)
+        for token in ("a", "b"):
+            (tmp_path / "g" / side / f"{token}.png").write_bytes(f"{side}-{token}".encode())
+    target = tmp_path / "images"
+    target.mkdir()
+    written = refresh_docs(tmp_path / "g", {"best": ["b", "a"], "worst": ["a", "b"]}, target)
+    assert [p.name for p in written] == ["embedded_success.png", "embedded_failure.png"]
+    assert (target / "embedded_success.png").read_bytes() == b"best-b"
+    assert (target / "embedded_failure.png").read_bytes() == b"worst-a"

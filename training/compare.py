@@ -7,7 +7,7 @@ Each RUN is a ``training.train`` output folder. Its row is named from its config
 ``model.type`` gbd -> GBD-GRU / GBD-BERT by text encoder; mssg -> MSSG, + "+Pre" when it was trained
 ``--init-from`` a checkpoint (``provenance.init_from``; not with ``--init-only image_branch``, a pre-trained
 image encoder alone), + "+Img" with images (``data.load_image``).
-The APs are the last ``eval`` record of ``RUN/metrics.jsonl`` (the final val evaluation), or
+The APs are the last val ``eval`` record of ``RUN/metrics.jsonl`` (the final val evaluation), or
 ``RUN/eval.json`` (a ``training.evaluate --json`` result) when the run has no eval record, or
 ``RUN/NAME`` with ``--eval NAME`` (e.g. every run evaluated on a held-out dataroot). ``--tag color``
 adds BEV AP@A on the commands of that tag. ms/frame
@@ -78,7 +78,7 @@ def read_run(run: Path, eval_name: str | None = None) -> dict:
                 record = json.loads(line)
             except json.JSONDecodeError as e:
                 raise ValueError(f"{metrics} line {n} is not JSON: {e}") from None
-            if record.get("type") == "eval":
+            if record.get("type") == "eval" and record.get("split", "val") == "val":  # not the dev selection
                 result, step = record, record.get("step")
     if result is None and (run / "eval.json").is_file():
         result = json.loads((run / "eval.json").read_text(encoding="utf-8"))

@@ -6,8 +6,12 @@ Steps (each skipped when its output already exists, so a rerun resumes):
 1. `python -m training.sim --out OUT/sim` (the embedded nuScenes-format dataroot),
 2. `python -m training.train --config mssg_sim.yaml --out OUT/mssg`,
 3. `python -m training.evaluate` on val, plain and with --shuffle-commands (does the language matter?),
-4. a gallery of BEV pictures (best and worst cases) and the README pictures,
+4. a gallery of BEV pictures (best and worst cases),
 5. the Table 2-style table, printed and written to OUT/table.md.
+
+It writes under OUT only (a fresh clone's `git status` stays clean). The README's two pictures in docs/images/
+are refreshed by their own command, from this gallery: `bash scripts/refresh_readme_images.sh` (or
+`--readme-pictures docs/images` here).
 """
 from __future__ import annotations
 
@@ -15,7 +19,6 @@ import argparse
 import json
 import logging
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -62,13 +65,12 @@ def language_line(plain: dict, shuffled: dict) -> str:
 
 
 def publish_readme_pictures(gallery: Path, drawn: dict, target: Path | None) -> None:
-    """Copy one success and one failure case where the README shows them (BEV + CAM_FRONT each)."""
+    """With --readme-pictures DIR only: copy one success and one failure case there (training.gallery)."""
     if target is None or not target.is_dir():
         return
-    for side, name in (("best", "embedded_success.png"), ("worst", "embedded_failure.png")):
-        if drawn.get(side):
-            shutil.copyfile(gallery / side / f"{drawn[side][0]}.png", target / name)
-            log.info("README picture: %s", target / name)
+    from training.gallery import refresh_docs
+
+    refresh_docs(gallery, drawn, target)
 
 
 def main(argv=None) -> int:
@@ -86,8 +88,10 @@ def _main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="simulator seed")
     p.add_argument("--set", dest="overrides", action="append", default=[], help="training config overrides")
     p.add_argument("--gallery", type=int, default=6, help="best and worst cases to draw")
-    p.add_argument("--readme-pictures", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "images",
-                   help="folder where the README's example pictures are refreshed (skipped when it does not exist)")
+    p.add_argument("--readme-pictures", type=Path, default=None,
+                   help="also copy one success and one failure case into this folder (e.g. docs/images, the README's "
+                        "pictures; skipped when it does not exist). Default: none, the main job writes only under "
+                        "--out; scripts/refresh_readme_images.sh refreshes docs/images")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")

@@ -27,7 +27,8 @@ def final_eval(run: Path) -> dict | None:
     metrics = run / "metrics.jsonl"
     if not metrics.is_file() or not (run / "model" / "model.safetensors").is_file():
         return None
-    evals = [r for r in map(json.loads, metrics.read_text().splitlines()) if r.get("type") == "eval"]
+    evals = [r for r in map(json.loads, metrics.read_text().splitlines())
+             if r.get("type") == "eval" and r.get("split", "val") == "val"]
     return evals[-1] if evals else None
 
 

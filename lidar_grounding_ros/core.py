@@ -164,6 +164,11 @@ class DropCounter:
         with self._lock:
             self.total[reason] += 1
 
+    def snapshot(self) -> Counter:
+        """A copy of the totals per reason (safe while other threads add)."""
+        with self._lock:
+            return Counter(self.total)
+
     def report(self) -> Optional[str]:
         with self._lock:
             new = self.total - self._reported
@@ -358,6 +363,16 @@ class GrounderCore:
     @property
     def command(self) -> Optional[str]:
         return self._command
+
+    @property
+    def has_camera_info(self) -> bool:
+        """Whether a valid camera_info has arrived (needed by the front-camera filter)."""
+        return self._camera is not None
+
+    @property
+    def has_lidar_to_camera(self) -> bool:
+        """Whether the LiDAR -> camera extrinsic is known (parameter or topic)."""
+        return self._lidar_to_camera is not None
 
     def set_command(self, data) -> Optional[Grounding]:
         """A new command (str or bytes). Returns a DELETE when the command clears the box, else None."""

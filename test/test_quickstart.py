@@ -50,14 +50,14 @@ def test_main_job_writes_only_under_out_and_leaves_docs_images_alone(tmp_path, m
     monkeypatch.setattr(quickstart, "run_step", fake_step)
     monkeypatch.setattr(training.gallery, "write_gallery", fake_gallery)
     out = tmp_path / "runs" / "quickstart"
-    assert quickstart.main(["--out", str(out)]) == 0
+    assert quickstart.main(["--out", str(out), "--max-steps", "100"]) == 0
     assert (out / "table.md").is_file()
     after = {p.name: hashlib.sha1(p.read_bytes()).hexdigest() for p in docs.glob("*.png")}
     assert after == before, "the main job must not touch docs/images"
 
     pictures = tmp_path / "pictures"
     pictures.mkdir()
-    assert quickstart.main(["--out", str(out), "--readme-pictures", str(pictures)]) == 0
+    assert quickstart.main(["--out", str(out), "--max-steps", "100", "--readme-pictures", str(pictures)]) == 0
     assert sorted(p.name for p in pictures.iterdir()) == ["embedded_failure.png", "embedded_success.png"]
     assert (pictures / "embedded_failure.png").read_bytes() == b"png worst"
 
@@ -75,3 +75,47 @@ def test_gallery_refresh_docs_copies_the_first_best_and_worst_case(tmp_path):
     assert [p.name for p in written] == ["embedded_success.png", "embedded_failure.png"]
     assert (target / "embedded_success.png").read_bytes() == b"best-b"
     assert (target / "embedded_failure.png").read_bytes() == b"worst-a"
+
+
+def test_budget_sets_the_schedule_from_the_measured_rate_and_max_steps_reproduces_it(tmp_path, monkeypatch, capsys):
+    """--budget-minutes: the calibrated steps/s fills what is left of the budget; the chosen N is printed with the
+    machine's matmul GFLOP/s, kept for a resume, and --max-steps N passes exactly N to training."""
+    import json
+
+    import training.quickstart as quickstart
+
+    commands = []
+
+    def fake_step(name, cmd, done=None):
+        commands.append(cmd)
+        if done is not None and not done.exists():
+            done.parent.mkdir(parents=True, exist_ok=True)
+            done.write_text(json.dumps(_result(False)) if done.suffix == ".json" else "")
+        return 0.0
+
+    monkeypatch.setattr(quickstart, "run_step", fake_step)
+    monkeypatch.setattr(quickstart, "calibrate", lambda *a, **k: 2.5)
+    monkeypatch.setattr("training.gallery.write_gallery", lambda *a, **k: {"best": [], "worst": []})
+    assert quickstart.main(["--out", str(tmp_path / "a"), "--budget-minutes", "2"]) == 0
+    plan = json.loads((tmp_path / "a" / "schedule.json").read_text())
+    assert plan["steps_per_s"] == 2.5 and plan["matmul_gflops"] > 0
+    assert quickstart.MIN_STEPS <= plan["steps"] <= int(2.5 * 120 * (1 - quickstart.EVAL_RESERVE))
+    train = next(c for c in commands if "training.train" in c)
+    assert f"train.steps={plan['steps']}" in train
+    printed = capsys.readouterr().out
+    assert f"--max-steps {plan['steps']}" in printed and "GFLOP/s" in printed
+    assert quickstart.budget_steps(2.0, 600.0, 100.0) == int((600 * (1 - quickstart.EVAL_RESERVE) - 100) * 2.0)
+    assert quickstart.budget_steps(2.0, 60.0, 100.0) == quickstart.MIN_STEPS
+    commands.clear()
+    assert quickstart.main(["--out", str(tmp_path / "b"), "--max-steps", "77"]) == 0
+    assert "train.steps=77" in next(c for c in commands if "training.train" in c)
+
+
+def test_calibration_measures_training_steps_per_second(sim_dataroot, tmp_path):
+    import sys
+
+    from training.quickstart import calibrate
+
+    rate = calibrate(sys.executable, "mssg_sim.yaml", ["train.batch_size=2"], sim_dataroot, tmp_path / "cal")
+    assert 0.05 < rate < 500
+    assert not (tmp_path / "cal").exists()  # the throwaway run is removed

@@ -4,7 +4,10 @@
 
 Steps (each skipped when its output already exists, so a rerun resumes):
 1. `python -m training.sim --out OUT/sim` (the embedded nuScenes-format dataroot),
-2. `python -m training.train --config mssg_sim.yaml --out OUT/mssg`,
+2. `python -m training.train --config mssg_sim.yaml --out OUT/mssg --set train.steps=N`: the same wall time on
+   every machine. A short calibration run measures this machine's steps/s, and N fills what is left of
+   `--budget-minutes` after simulating and before evaluating; N is printed, and `--max-steps N` reproduces the
+   run exactly (no calibration) on any machine,
 3. `python -m training.evaluate` on val, plain and with --shuffle-commands (does the language matter?),
 4. a gallery of BEV pictures (best and worst cases),
 5. the Table 2-style table, printed and written to OUT/table.md.
@@ -25,6 +28,38 @@ import time
 from pathlib import Path
 
 log = logging.getLogger("training.quickstart")
+# The whole quick start (install excluded) within 15 minutes: 14 leave a margin for process start-ups.
+DEFAULT_BUDGET_MINUTES = 14.0
+CALIBRATION_STEPS = (10, 30)     # steps/s measured between these two logged steps of a throwaway run
+EVAL_RESERVE = 0.12              # share of the budget kept for evaluation (plain + shuffled), gallery and table
+MIN_STEPS = 50
+
+
+def calibrate(py: str, config: str, overrides: list[str], dataroot: Path, folder: Path) -> float:
+    """This machine's training steps/s for the config: a throwaway run of CALIBRATION_STEPS[1] steps, timed
+    between two logged steps so that start-up and the first (slow) steps do not count."""
+    import shutil
+
+    shutil.rmtree(folder, ignore_errors=True)
+    first, last = CALIBRATION_STEPS
+    cmd = [py, "-m", "training.train", "--config", config, "--out", str(folder), "--dataroot", str(dataroot),
+           "--max-steps", str(last), "--quiet", "--set", f"train.log_every={first}", "--set", "eval.max_commands=4",
+           "--set", "train.save_every_steps=0"]
+    for item in overrides:
+        cmd += ["--set", item]
+    run_step("calibrate", cmd)
+    records = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
+    elapsed = {r["step"]: r["elapsed_s"] for r in records if r.get("type") == "train"}
+    shutil.rmtree(folder, ignore_errors=True)
+    if first not in elapsed or last not in elapsed or elapsed[last] <= elapsed[first]:
+        raise RuntimeError(f"calibration: no timing at steps {first} and {last} in {folder / 'metrics.jsonl'}")
+    return (last - first) / (elapsed[last] - elapsed[first])
+
+
+def budget_steps(steps_per_s: float, budget_s: float, spent_s: float) -> int:
+    """Training steps that fit the budget: what is left after ``spent_s`` minus the evaluation reserve."""
+    left = budget_s * (1.0 - EVAL_RESERVE) - spent_s
+    return max(MIN_STEPS, int(left * steps_per_s))
 
 
 def run_step(name: str, cmd: list[str], done: Path | None = None) -> float:
@@ -87,6 +122,13 @@ def _main(argv=None) -> int:
     p.add_argument("--config", default="mssg_sim.yaml", help="training config")
     p.add_argument("--seed", type=int, default=0, help="simulator seed")
     p.add_argument("--set", dest="overrides", action="append", default=[], help="training config overrides")
+    p.add_argument("--budget-minutes", type=float, default=DEFAULT_BUDGET_MINUTES,
+                   help="wall-clock budget of the whole job (simulate, calibrate, train, evaluate): the training "
+                        "length is set from the steps/s measured at the start, so the job takes the same time on "
+                        "every machine")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="train exactly this many optimizer steps (the number a budgeted run printed): reproduces that "
+                        "run on any machine; skips the calibration")
     p.add_argument("--gallery", type=int, default=6, help="best and worst cases to draw")
     p.add_argument("--readme-pictures", type=Path, default=None,
                    help="also copy one success and one failure case into this folder (e.g. docs/images, the README's "
@@ -98,6 +140,12 @@ def _main(argv=None) -> int:
     py = sys.executable
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
+    if args.budget_minutes <= 0 or (args.max_steps is not None and args.max_steps < 1):
+        raise ValueError("--budget-minutes must be > 0 and --max-steps >= 1")
+    from training.machine import matmul_gflops
+
+    started = time.time()
+    gflops = matmul_gflops()
     sim, run = out / "sim", out / "mssg"
     timings = {}
     timings["simulate"] = run_step("simulate", [py, "-m", "training.sim", "--out", str(sim), "--seed", str(args.seed)],
@@ -105,6 +153,21 @@ def _main(argv=None) -> int:
     train_cmd = [py, "-m", "training.train", "--config", args.config, "--out", str(run), "--dataroot", str(sim)]
     for item in args.overrides:
         train_cmd += ["--set", item]
+    schedule = out / "schedule.json"  # the step count a resumed run must keep
+    if args.max_steps is not None:
+        plan = {"steps": args.max_steps, "source": "--max-steps"}
+    elif schedule.is_file():
+        plan = json.loads(schedule.read_text())
+    else:
+        steps_per_s = calibrate(py, args.config, args.overrides, sim, out / "calibration")
+        plan = {"steps": budget_steps(steps_per_s, 60.0 * args.budget_minutes, time.time() - started),
+                "source": f"--budget-minutes {args.budget_minutes:g}", "steps_per_s": round(steps_per_s, 3),
+                "matmul_gflops": round(gflops, 1)}
+    schedule.write_text(json.dumps(plan, indent=1) + "\n")
+    rate = f" at {plan['steps_per_s']} steps/s measured here" if "steps_per_s" in plan else ""
+    log.info("training %d steps (%s%s); reproduce this run on any machine with --max-steps %d",
+             plan["steps"], plan["source"], rate, plan["steps"])
+    train_cmd += ["--set", f"train.steps={plan['steps']}"]
     if (run / "last" / "model.safetensors").exists() and not (run / "done").exists():
         train_cmd.append("--resume")
     timings["train"] = run_step("train", train_cmd, done=run / "done")
@@ -130,7 +193,11 @@ def _main(argv=None) -> int:
         table_markdown([("MSSG", evals["plain"]), ("MSSG, shuffled commands", evals["shuffled"])]),
         language_line(evals["plain"], evals["shuffled"]),
         "### By tag", tag_markdown(evals["plain"]),
-        "timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items() if v),
+        "timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items() if v)
+        + f"; total {time.time() - started:.0f}",
+        f"machine: 2048^2 fp32 matmul {gflops:.0f} GFLOP/s; trained {plan['steps']} steps ({plan['source']}"
+        + (f", {plan['steps_per_s']} steps/s" if "steps_per_s" in plan else "")
+        + f"); reproduce with `python -m training.quickstart --max-steps {plan['steps']}`",
     ])
     (out / "table.md").write_text(table + "\n")
     print("\n" + table + "\n")

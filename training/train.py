@@ -245,7 +245,13 @@ def train(args) -> dict:
     steps_per_epoch = len(batches_of(0))
     if steps_per_epoch == 0:
         raise ValueError(f"the train split has {len(train_set)} commands, fewer than one batch of {batch_size}")
-    total_steps = epochs * steps_per_epoch
+    if train_cfg.get("steps") is not None:  # train.steps: the schedule in optimizer steps (as many epochs as needed)
+        total_steps = int(train_cfg["steps"])
+        if total_steps < 1:
+            raise ValueError(f"train.steps must be >= 1, got {total_steps}")
+        epochs = math.ceil(total_steps / steps_per_epoch)
+    else:
+        total_steps = epochs * steps_per_epoch
     if args.max_steps is not None:
         total_steps = min(total_steps, args.max_steps)
 

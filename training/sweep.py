@@ -6,7 +6,8 @@
 This is the paper's gamma sensitivity analysis (Sec. 4.4, the binary-mask negative sampling ratio), and works
 for any key that --set accepts. Each value trains `python -m training.train ... --set KEY=VALUE` into
 OUT/KEY=VALUE/; a value whose run already holds its final evaluation is not trained again, so a rerun
-resumes the sweep. OUT/sweep.json holds every value's val metrics and OUT/sweep.md the table.
+resumes the sweep. OUT/sweep.json holds the swept values and every finished value's val metrics, OUT/sweep.md
+the table (`python -m training.report --sweep OUT` lists every value, unfinished ones too).
 """
 from __future__ import annotations
 
@@ -111,7 +112,8 @@ def _main(argv=None) -> int:
                 log.info("[%s=%s] done in %.0f s", args.key, value, time.time() - t0)
     rows = [{"value": v, "run": str(runs[v]), "eval": final_eval(runs[v])} for v in args.values]
     rows = [dict(r, step=r["eval"]["step"]) for r in rows if r["eval"] is not None]
-    (args.out / "sweep.json").write_text(json.dumps({"key": args.key, "config": args.config, "rows": rows}, indent=1))
+    (args.out / "sweep.json").write_text(json.dumps({"key": args.key, "config": args.config, "values": args.values,
+                                                     "rows": rows}, indent=1))
     table = sweep_markdown(args.key, rows)
     (args.out / "sweep.md").write_text(table + "\n")
     print("\n" + table + "\n")

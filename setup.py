@@ -22,12 +22,14 @@ setup(
     packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*", "models", "models.*", "training", "training.*"]),
     package_data={
         "training": ["configs/*.yaml", "configs/_base_/*/*.yaml"],
-        PACKAGE: ["config/*.xml"],
+        PACKAGE: ["config/*.xml", "config/*.yaml", "config/*.rviz"],
     },
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", glob(f"{PACKAGE}/config/*.xml")),
+        # the Fast DDS profile, the parameters file (grounder.yaml) and the RViz2 config (grounder.rviz)
+        (f"share/{PACKAGE}/config", sorted(glob(f"{PACKAGE}/config/*.xml") + glob(f"{PACKAGE}/config/*.yaml")
+                                           + glob(f"{PACKAGE}/config/*.rviz"))),
     ],
     # The runtime (the grounder node: load a checkpoint, ground clouds) needs only these. torch is
     # deliberately unpinned: GPU users install their own CUDA build first (scripts/setup_env.sh installs

@@ -30,9 +30,10 @@ def test_colcon_build_layout(tmp_path, ros_env):
     assert grounder.is_file() and os.access(grounder, os.X_OK)
     assert (install / "share" / "ament_index" / "resource_index" / "packages" / "lidar_grounding_ros").is_file()
     assert (install / "share" / "lidar_grounding_ros" / "package.xml").is_file()
-    assert (install / "share" / "lidar_grounding_ros" / "config" / "fastdds_large_data.xml").is_file()
     site = next((install / "lib").glob("python3*/site-packages"))
-    assert (site / "lidar_grounding_ros" / "config" / "fastdds_large_data.xml").is_file()
+    for name in ("fastdds_large_data.xml", "grounder.yaml", "grounder.rviz"):  # share/ and beside the package
+        assert (install / "share" / "lidar_grounding_ros" / "config" / name).is_file(), name
+        assert (site / "lidar_grounding_ros" / "config" / name).is_file(), name
     # The installed executable runs the node: a missing checkpoint is a clear error and exit code 2.
     env = dict(ros_env, PYTHONPATH=os.pathsep.join(filter(None, [str(site), ros_env.get("PYTHONPATH")])))
     run = subprocess.run([str(grounder), "--ros-args", "-p", f"model_path:={tmp_path / 'missing'}"], env=env,

@@ -49,6 +49,10 @@ class Report:
         return dict(self.values)[key]
 
 
+def _short(text: str, limit: int = 200) -> str:
+    return text if len(text) <= limit else text[:limit - 1] + "\u2026"
+
+
 def _ms(values: list, q: float) -> str:
     return f"{float(np.percentile(values, q)):.2f}" if values else NOT_AVAILABLE
 
@@ -135,7 +139,7 @@ class GroundingStats:
         values = [
             ("backend", self.backend),
             ("model path", self.model_path),
-            ("active command", command or ""),
+            ("active command", _short(command or "")),
             ("front-camera filter", "on" if self.front_camera_filter else "off"),
             ("camera_info", "received" if camera_info else "missing"),
             ("lidar_to_camera", "set" if lidar_to_camera else "missing"),

@@ -19,6 +19,13 @@ Publishes:
                          text = JSON {score, command, wait_ms, preprocess_ms, model_ms} (RViz ignores
                          it): time waiting for the model, conversion + filtering, model.
   ``grounding/markers``  visualization_msgs/MarkerArray: that box plus a TEXT_VIEW_FACING label.
+  ``grounding/processing_time_ms`` std_msgs/Float64, per grounded cloud: from taking the cloud to its
+                         published marker (conversion, filter, model), without the wait (Autoware's convention).
+  ``/diagnostics``       diagnostic_msgs/DiagnosticArray once a second: one status ``<node name>: grounding``,
+                         hardware_id the node's name; OK / WARN (drops other than no_command, stale clouds, no
+                         camera_info for a front-camera-filter checkpoint) / ERROR (model errors) over the last
+                         second, with backend, model path, command, clouds received / grounded / dropped by
+                         reason, latency and processing time p50/p95, last score (lidar_grounding_ros.diagnostics).
 QoS: lidar_grounding_ros/qos.py.
 
 Parameters come in two kinds (the list below is made from ``PARAMETERS``, the one table in this
@@ -41,12 +48,12 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from lidar_grounding_ros import messages
+from lidar_grounding_ros import diagnostics, messages
 from lidar_grounding_ros.core import (CheckpointError, GrounderCore, GrounderParams, Grounding, LatestSlot,
                                      ParameterError)
 from lidar_grounding_ros.dds import ensure_ros_env
 from lidar_grounding_ros.pointcloud2 import DEFAULT_FIELDS
-from lidar_grounding_ros.qos import COMMAND_QOS, MARKER_QOS, SENSOR_QOS
+from lidar_grounding_ros.qos import COMMAND_QOS, DIAGNOSTICS_QOS, MARKER_QOS, SENSOR_QOS
 
 
 class ParameterSpec(NamedTuple):
@@ -127,6 +134,7 @@ class GrounderNode(Node):
 
         self.marker_pub = self.create_publisher(self.types.Marker, "grounding/marker", MARKER_QOS)
         self.markers_pub = self.create_publisher(self.types.MarkerArray, "grounding/markers", MARKER_QOS)
+        self._init_diagnostics()
         # The executor serves ready subscriptions in creation order: command and camera state first,
         # so a cloud that arrives together with them is grounded with the new state.
         self.create_subscription(self.types.String, "command", self._on_command, COMMAND_QOS)
@@ -143,6 +151,7 @@ class GrounderNode(Node):
     # -------------------------------------------------------------- callbacks (executor thread)
 
     def _on_cloud(self, msg) -> None:
+        self.stats.cloud_received()
         if self._slot.put((time.perf_counter(), msg, self.core.command)):
             self.core.drops.add("stale")
             self.get_logger().debug("a cloud was replaced by a newer one before grounding (model slower than "
@@ -194,7 +203,8 @@ class GrounderNode(Node):
             if item is None:
                 continue
             received_at, msg, command = item
-            waited_ms = 1e3 * (time.perf_counter() - received_at)
+            taken_at = time.perf_counter()
+            waited_ms = 1e3 * (taken_at - received_at)
             try:
                 result = self.core.ground(msg, command)
             except Exception as e:  # noqa: BLE001 - a model failure on one cloud must not kill the node
@@ -204,6 +214,39 @@ class GrounderNode(Node):
             if result is not None and self._running:
                 result.timings_ms["wait_ms"] = waited_ms  # time in the slot while the model was busy
                 self.publish(result)
+                self._grounded(result, received_at, taken_at)
+
+    # -------------------------------------------------------------- diagnostics
+
+    def _init_diagnostics(self) -> None:
+        """``/diagnostics`` (once a second) and ``grounding/processing_time_ms`` (per grounded cloud); the
+        counting and the levels are lidar_grounding_ros.diagnostics.GroundingStats (ROS-free)."""
+        from diagnostic_msgs.msg import DiagnosticArray
+        from std_msgs.msg import Float64
+
+        self._float64 = Float64
+        backend = self.get_parameter("backend").value if self.has_parameter("backend") else "torch"
+        self.stats = diagnostics.GroundingStats(self.core.drops, backend=backend,
+                                                model_path=self.get_parameter("model_path").value,
+                                                front_camera_filter=self.core.front_camera_filter)
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
+        self.processing_time_pub = self.create_publisher(Float64, "grounding/processing_time_ms", DIAGNOSTICS_QOS)
+        self._diagnostics_timer = self.create_timer(diagnostics.PERIOD_S, self._publish_diagnostics)
+
+    def _grounded(self, result: Grounding, received_at: float, taken_at: float) -> None:
+        done = time.perf_counter()
+        processing_ms = 1e3 * (done - taken_at)
+        self.processing_time_pub.publish(self._float64(data=processing_ms))
+        self.stats.cloud_grounded(1e3 * (done - received_at), processing_ms, result.score,
+                                  model_error=result.reason == "non_finite_box")
+
+    def _publish_diagnostics(self) -> None:
+        core = self.core
+        report = self.stats.report(command=core.command, camera_info=core.has_camera_info,
+                                   lidar_to_camera=core.has_lidar_to_camera)
+        self.diagnostics_pub.publish(diagnostics.diagnostic_array(
+            report, name=f"{self.get_name()}: {diagnostics.TASK}", hardware_id=self.get_name(),
+            stamp=self.get_clock().now().to_msg()))
 
     def publish(self, result: Grounding) -> None:
         t = self.types

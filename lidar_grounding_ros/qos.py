@@ -7,6 +7,8 @@
   lives. A publisher must be transient-local too, or DDS reports incompatible QoS and nothing arrives.
 - ``MARKER_QOS`` (reliable, volatile, keep last 10): ``grounding/marker`` and ``grounding/markers``,
   and any other topic a tool replays.
+- ``DIAGNOSTICS_QOS`` (reliable, volatile, keep last 10, as ``diagnostic_updater`` publishes): ``/diagnostics``
+  and ``grounding/processing_time_ms``.
 
 :func:`qos_for` picks one of them for a bag topic's message type (``bags.SENSOR_TYPES``,
 ``bags.LATCHED_TYPES``), as ``replay`` publishes and records.
@@ -21,6 +23,8 @@ SENSOR_QOS = qos_profile_sensor_data
 COMMAND_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 MARKER_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+DIAGNOSTICS_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
 
 
 def qos_for(msgtype: str) -> QoSProfile:

@@ -16,6 +16,7 @@
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
 
   <!-- Python dependencies, as rosdep keys where they exist. -->
   <exec_depend>python3-torch</exec_depend>

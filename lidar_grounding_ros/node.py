@@ -4,6 +4,9 @@
              -r image:=/CAM_FRONT/image_raw -r camera_info:=/CAM_FRONT/camera_info \\
              -p lidar_to_camera:="[16 floats, row-major]"
 
+    grounder --ros-args --params-file grounder.yaml   # every parameter in a file: a copy of the shipped one,
+                                                      # python -m lidar_grounding_ros.config_files params
+
 Subscribes (relative names, remap with ``--ros-args -r``):
   ``points``       sensor_msgs/PointCloud2, sensor-data QoS. Only the newest cloud is kept: one that
                    arrives while the model is busy replaces the waiting one (counted as ``stale``).

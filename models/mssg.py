@@ -45,7 +45,7 @@ from models.heads import CenterGridCoder, build_head
 from models.image_lifting import ImageBEVBranch, build_image_branch
 from models.inputs import grounding_inputs, per_command
 from models.registry import call_with_config
-from models.text_encoders import build_text_encoder
+from models.text_encoders import TextFeatures, build_text_encoder
 from models.trunk import build_bev_trunk
 from models.wsa import build_wsa
 
@@ -72,9 +72,22 @@ class MSSG(nn.Module):
     def tokenizer(self):
         return self.text_encoder.tokenizer
 
-    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+    def encode_text(self, commands) -> TextFeatures:
+        """The command-only part: text features (pooled (B, C), tokens (B, T, C), mask (B, T)) of ``commands``.
+
+        Computed once per command and passed to :meth:`forward` / :meth:`predict` as ``text`` for every cloud it
+        is grounded in (the node's text cache); the exported backends run it as their own graph."""
+        return self.text_encoder.encode(commands)
+
+    def forward(self, batch: dict, text: Optional[TextFeatures] = None) -> dict[str, torch.Tensor]:
+        """Head maps of every command of ``batch``; ``text`` = :meth:`encode_text` of ``batch["commands"]`` when
+        the caller has it already (one row per command), else it is computed here."""
         # the point and image BEV maps do not depend on the command: once per cloud, then gathered per command
         points, commands, cloud_index = grounding_inputs(batch)
+        if text is None:
+            text = self.encode_text(commands)
+        elif text.pooled.shape[0] != len(commands):
+            raise ValueError(f"text features have {text.pooled.shape[0]} rows for {len(commands)} commands")
         bev_maps = [self.bev_backbone(self.point_encoder(points))]
         if self.image_branch is not None:
             bev_maps.append(self.image_branch(batch, bev_maps[0]))
@@ -82,11 +95,8 @@ class MSSG(nn.Module):
         if self.aux_detection is not None and self.training:
             aux = self.aux_detection(torch.cat(bev_maps, dim=1))
         bev_maps = [per_command(m, cloud_index) for m in bev_maps]
-        if self.attributes is None:
-            outputs = self.head(self.wsa(self.fusion(bev_maps, self.text_encoder(commands))))
-        else:
-            text = self.text_encoder.encode(commands)
-            outputs = self.head(self.wsa(self.fusion(bev_maps, text.pooled)))
+        outputs = self.head(self.wsa(self.fusion(bev_maps, text.pooled)))
+        if self.attributes is not None:
             attributes = self.attributes(bev_maps[-1], text.tokens, text.mask)
             outputs["heatmap"] = outputs["heatmap"] + attributes.pop("attr_score").to(outputs["heatmap"].dtype)
             outputs.update(attributes)
@@ -115,9 +125,11 @@ class MSSG(nn.Module):
         return result
 
     @torch.no_grad()
-    def predict(self, batch: dict, logit_bonus: Optional[torch.Tensor] = None) -> dict[str, torch.Tensor]:
-        """``boxes`` (B, 7), ``scores`` (B,), ``index`` (B,): ``CenterGridCoder.decode_grounding`` of the head maps."""
-        return self.coder.decode_grounding(self.forward(batch), logit_bonus)
+    def predict(self, batch: dict, logit_bonus: Optional[torch.Tensor] = None,
+                text: Optional[TextFeatures] = None) -> dict[str, torch.Tensor]:
+        """``boxes`` (B, 7), ``scores`` (B,), ``index`` (B,): ``CenterGridCoder.decode_grounding`` of the head maps
+        (``text``: cached :meth:`encode_text` of the batch's commands, as in :meth:`forward`)."""
+        return self.coder.decode_grounding(self.forward(batch, text), logit_bonus)
 
 
 def build_mssg(model_cfg: dict, tokenizer, bert: Optional[nn.Module] = None,

@@ -36,7 +36,7 @@ class WindowAttention(nn.Module):
             x = F.pad(x, (0, 0, 0, pad_w, 0, pad_h))
         hp, wp = h + pad_h, w + pad_w
         windows = x.reshape(b, hp // s, s, wp // s, s, c).permute(0, 1, 3, 2, 4, 5).reshape(-1, s * s, c)
-        qkv = self.qkv(windows).view(len(windows), s * s, 3, self.num_heads, c // self.num_heads)
+        qkv = self.qkv(windows).view(windows.shape[0], s * s, 3, self.num_heads, c // self.num_heads)
         q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each (nW*B, heads, s*s, d)
         mask = None
         if pad_h or pad_w:
@@ -45,7 +45,7 @@ class WindowAttention(nn.Module):
             valid = valid.view(hp // s, s, wp // s, s).permute(0, 2, 1, 3).reshape(-1, s * s)
             mask = valid.repeat(b, 1)[:, None, None, :]  # keys only; every window has a real cell
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        out = self.proj(out.transpose(1, 2).reshape(len(windows), s * s, c))
+        out = self.proj(out.transpose(1, 2).reshape(windows.shape[0], s * s, c))
         out = out.view(b, hp // s, wp // s, s, s, c).permute(0, 1, 3, 2, 4, 5).reshape(b, hp, wp, c)
         return out[:, :h, :w]
 

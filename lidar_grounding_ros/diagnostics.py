@@ -74,7 +74,7 @@ class GroundingStats:
         self._lock = threading.Lock()
         self._period_start = clock()
         self._drops_before: Counter = Counter(drops.snapshot())
-        self._received = self._grounded = self._model_errors = 0
+        self._received = self._grounded = self._model_errors = self._withdrawn = 0
         self._received_total = self._grounded_total = 0
         self._latency_ms: list = []
         self._processing_ms: list = []
@@ -85,14 +85,17 @@ class GroundingStats:
             self._received += 1
             self._received_total += 1
 
-    def cloud_grounded(self, latency_ms: float, processing_ms: float, score: float, model_error: bool = False) -> None:
+    def cloud_grounded(self, latency_ms: float, processing_ms: float, score: float, model_error: bool = False,
+                       withdrawn: bool = False) -> None:
         """A cloud went through the model and its result was published. ``latency_ms``: from its arrival to the
         publication; ``processing_ms``: the grounding itself (conversion, filter, model, publication), without
-        the wait for the previous cloud; ``model_error``: the model's output was unusable (a non-finite box)."""
+        the wait for the previous cloud; ``model_error``: the model's output was unusable (a non-finite box);
+        ``withdrawn``: a DELETE was published instead of a box (score below min_score, or the model error)."""
         with self._lock:
             self._grounded += 1
             self._grounded_total += 1
             self._model_errors += bool(model_error)
+            self._withdrawn += bool(withdrawn)
             if len(self._latency_ms) < MAX_SAMPLES:
                 self._latency_ms.append(float(latency_ms))
                 self._processing_ms.append(float(processing_ms))
@@ -109,10 +112,11 @@ class GroundingStats:
             period_s = now - self._period_start
             dropped = totals - self._drops_before
             received, grounded, model_errors = self._received, self._grounded, self._model_errors
+            withdrawn = self._withdrawn
             latency, processing, last_score = self._latency_ms, self._processing_ms, self._last_score
             received_total, grounded_total = self._received_total, self._grounded_total
             self._period_start, self._drops_before = now, totals
-            self._received = self._grounded = self._model_errors = 0
+            self._received = self._grounded = self._model_errors = self._withdrawn = 0
             self._latency_ms, self._processing_ms = [], []
 
         errors = model_errors + sum(dropped[r] for r in MODEL_ERROR_DROPS)
@@ -146,6 +150,7 @@ class GroundingStats:
             ("period s", f"{period_s:.2f}"),
             ("clouds received", str(received)),
             ("clouds grounded", str(grounded)),
+            ("boxes withdrawn", str(withdrawn)),
             ("clouds dropped", str(sum(dropped.values()))),
             ("model errors", str(errors)),
         ]

@@ -241,7 +241,7 @@ class GrounderNode(Node):
         processing_ms = 1e3 * (done - taken_at)
         self.processing_time_pub.publish(self._float64(data=processing_ms))
         self.stats.cloud_grounded(1e3 * (done - received_at), processing_ms, result.score,
-                                  model_error=result.reason == "non_finite_box")
+                                  model_error=result.reason == "non_finite_box", withdrawn=result.is_delete)
 
     def _publish_diagnostics(self) -> None:
         core = self.core

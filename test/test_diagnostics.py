@@ -54,13 +54,16 @@ def test_grounding_ok_with_latency_percentiles_per_period():
     assert report.value("active command") == "park behind the white truck"
     assert report.value("latency p50 ms") == "19.50" and report.value("latency p95 ms") == "28.05"
     assert report.value("processing time p50 ms") == "14.50"
-    assert report.value("last score") == "0.6900"
+    assert report.value("last score") == "0.6900" and report.value("boxes withdrawn") == "0"
     # the next period starts empty; totals and the last score carry over
     stats.cloud_received()
     report = stats.report(command="park behind the white truck")
     assert report.value("clouds grounded") == "0" and report.value("latency p50 ms") == NOT_AVAILABLE
     assert report.value("clouds received total") == "21" and report.value("clouds grounded total") == "20"
     assert report.value("last score") == "0.6900"
+    stats.cloud_grounded(10.0, 5.0, 0.1, withdrawn=True)  # below min_score: a DELETE, still OK
+    report = stats.report(command="park behind the white truck")
+    assert report.level == OK and report.value("boxes withdrawn") == "1" and report.value("last score") == "0.1000"
 
 
 @pytest.mark.parametrize("reason", ["stale", "no_camera_info", "bad_cloud", "empty_cloud", "no_extrinsic"])

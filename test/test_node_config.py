@@ -132,7 +132,7 @@ def test_params_file_and_diagnostics(filter_checkpoint, observer, ros_env, nusce
         o.wait_for(lambda: "command: 'the white truck'" in node_log(), 20, "the command", node_log)
         warned = lambda: o.status_where(  # noqa: E731
             lambda level, _, message, values: level == diagnostics.WARN and "no camera_info" in message
-            and int(values["dropped no_camera_info"]) > 0)
+            and int(values.get("dropped no_camera_info", 0)) > 0)  # a period may close between receipt and drop
         deadline = time.monotonic() + 30
         while not warned():
             assert time.monotonic() < deadline, f"no WARN status for clouds without camera_info: " \
@@ -144,6 +144,7 @@ def test_params_file_and_diagnostics(filter_checkpoint, observer, ros_env, nusce
         assert message.startswith("no camera_info for the front-camera filter") and values["camera_info"] == "missing"
         assert values["active command"] == "the white truck" and values["clouds grounded"] == "0"
         assert not o.markers
+        print(f"without camera_info: WARN {message!r}")
 
         # 4. camera_info arrives: clouds are grounded (the file's lidar_to_camera and max_points in use) and the
         # status goes back to OK, with latency and score; one processing_time_ms per grounded cloud.
@@ -165,8 +166,14 @@ def test_params_file_and_diagnostics(filter_checkpoint, observer, ros_env, nusce
                             and int(values["clouds grounded"]) > 0)
         _, _, message, values = ok
         assert re.fullmatch(r"grounding \d+ of \d+ clouds", message), message
+        print(f"with camera_info: OK {message!r}, " + ", ".join(f"{k} {v}" for k, v in values.items()))
         assert float(values["latency p50 ms"]) >= float(values["processing time p50 ms"]) > 0
         assert 0 <= float(values["last score"]) <= 1
+        # min_score 0.125 from the file: the same cloud and command give the same score every time; below it,
+        # every marker is a DELETE (the box withdrawn), counted as such
+        withdrawn = float(values["last score"]) < 0.125
+        assert o.markers and all((m.action == R.Marker.DELETE) == withdrawn for _, m in o.markers)
+        assert values["boxes withdrawn"] == (values["clouds grounded"] if withdrawn else "0")
         assert int(values["dropped no_camera_info total"]) > 0 and values["dropped no_camera_info"] == "0"
         o.wait_for(lambda: len(o.processing_ms) >= len(o.markers) > 0, 10, "processing_time_ms", node_log)
         assert all(0 < ms < 30_000 for ms in o.processing_ms)

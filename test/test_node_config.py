@@ -93,7 +93,7 @@ def test_params_file_and_diagnostics(filter_checkpoint, observer, ros_env, nusce
     lidar_to_camera = np.asarray(camera["lidar2cam"], dtype=np.float64).ravel().tolist()
     intrinsic = np.asarray(camera["cam2img"], dtype=np.float64)[:3, :3]
     # 3,067 of the sweep's points lie in the front camera's view: max_points 2000 subsamples them
-    changes = {"model_path": str(filter_checkpoint), "min_score": 0.125, "max_points": 2000, "num_threads": 1,
+    changes = {"model_path": str(filter_checkpoint), "min_score": 2.0, "max_points": 2000, "num_threads": 1,
                "drop_report_period": 0.5, "image_sync_tolerance": 0.2, "lidar_to_camera": lidar_to_camera}
     params_file = changed_params_file(tmp_path / "grounder.yaml", changes)
     log_path = tmp_path / "node.log"
@@ -169,11 +169,9 @@ def test_params_file_and_diagnostics(filter_checkpoint, observer, ros_env, nusce
         print(f"with camera_info: OK {message!r}, " + ", ".join(f"{k} {v}" for k, v in values.items()))
         assert float(values["latency p50 ms"]) >= float(values["processing time p50 ms"]) > 0
         assert 0 <= float(values["last score"]) <= 1
-        # min_score 0.125 from the file: the same cloud and command give the same score every time; below it,
-        # every marker is a DELETE (the box withdrawn), counted as such
-        withdrawn = float(values["last score"]) < 0.125
-        assert o.markers and all((m.action == R.Marker.DELETE) == withdrawn for _, m in o.markers)
-        assert values["boxes withdrawn"] == (values["clouds grounded"] if withdrawn else "0")
+        # min_score 2.0 from the file, above any score: every marker is a DELETE (the box withdrawn), counted so
+        assert o.markers and all(m.action == R.Marker.DELETE for _, m in o.markers)
+        assert values["boxes withdrawn"] == values["clouds grounded"]
         assert int(values["dropped no_camera_info total"]) > 0 and values["dropped no_camera_info"] == "0"
         o.wait_for(lambda: len(o.processing_ms) >= len(o.markers) > 0, 10, "processing_time_ms", node_log)
         assert all(0 < ms < 30_000 for ms in o.processing_ms)

@@ -4,6 +4,10 @@
 #   D=/path/to/dataroot OUT=runs/cmp PY=python bash scripts/reproduce_comparison.sh
 # Every step is skipped when its output exists, so a rerun resumes. About 2.5 h on 2 CPU cores, run one by one;
 # the runs of one stage are independent, so on a bigger machine they can run side by side.
+# Every grounding run keeps what training.report needs: RUN/val.json and RUN/heldout.json (evaluate --json, with
+# per-command rows) and RUN/val_predictions.json, RUN/heldout_predictions.json. OUT/results.md is the report
+# (AP tables, paired differences against MSSG with their standard errors, tags, the gamma sweep); it ends by
+# printing each run's steps, CPU time and steps/s, and the CPU time of the whole script.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -11,16 +15,8 @@ D="${D:-runs/quickstart/sim}"
 OUT="${OUT:-runs/comparison}"
 PY="${PY:-.venv/bin/python}"
 export HF_HUB_OFFLINE=1
+source scripts/lib.sh   # train, evaluate_val, evaluate_heldout, print_cost, and the CPU-time print at exit
 mkdir -p "$OUT"
-
-train() {  # train NAME CONFIG [args...]: one training run, skipped when it finished
-  local name=$1 config=$2; shift 2
-  if [ -f "$OUT/$name/done" ]; then echo "[$name] done"; return; fi
-  local resume=()
-  [ -f "$OUT/$name/last/model.safetensors" ] && resume=(--resume)
-  "$PY" -m training.train --config "$config" --dataroot "$D" --out "$OUT/$name" "${resume[@]}" "$@"
-  touch "$OUT/$name/done"
-}
 
 detection_eval() {  # the devkit's mAP / NDS of a detector run
   [ -f "$OUT/$1/detection.json" ] || "$PY" -m training.detection_eval --checkpoint "$OUT/$1/model" --dataroot "$D" \
@@ -63,12 +59,16 @@ GROUNDING=(gbd_gru_sim gbd_bert_sim mssg_sim mssg_img_sim mssg_pre_sim mssg_pre_
 [ -f "$OUT/heldout/talk2car/val_commands.json" ] || "$PY" -m training.sim --out "$OUT/heldout" --seed 1 \
   --train 4 --val 2000 -q
 for run in "${GROUNDING[@]}"; do
-  [ -f "$OUT/$run/heldout.json" ] || "$PY" -m training.evaluate --checkpoint "$OUT/$run/model" \
-    --dataroot "$OUT/heldout" --split val --json "$OUT/$run/heldout.json"
+  evaluate_val "$run"
+  evaluate_heldout "$run" "$OUT/heldout"
 done
 "$PY" -m training.compare --eval heldout.json --tag color --out "$OUT/table_heldout.md" \
   --runs "${GROUNDING[@]/#/$OUT/}"
 
-# gamma sensitivity (Sec. 4.4), on a shorter schedule
-"$PY" -m training.sweep --config mssg_sim.yaml --dataroot "$D" --key model.loss.gamma \
-  --values 0.1 0.2 0.4 0.7 1.0 --max-steps "${GAMMA_STEPS:-1000}" --out "$OUT/gamma"
+# gamma sensitivity (Sec. 4.4), on a shorter schedule: its own command, run here too
+D="$D" OUT="$OUT" PY="$PY" bash scripts/reproduce_gamma.sh
+
+# The README's tables from the JSONs above (pasted into the README from this output)
+"$PY" -m training.report --runs "${GROUNDING[@]/#/$OUT/}" --eval val.json heldout.json --tag color \
+  --sweep "$OUT/gamma" --out "$OUT/results.md" --json "$OUT/results.json"
+print_cost "$OUT"/det_sim "$OUT"/det_sim_noaug "$OUT"/det_img_sim "$OUT"/det_img_sim_noaug "${GROUNDING[@]/#/$OUT/}"

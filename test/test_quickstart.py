@@ -50,8 +50,11 @@ def test_main_job_writes_only_under_out_and_leaves_docs_images_alone(tmp_path, m
     monkeypatch.setattr(quickstart, "run_step", fake_step)
     monkeypatch.setattr(training.gallery, "write_gallery", fake_gallery)
     out = tmp_path / "runs" / "quickstart"
+    (out / "mssg").mkdir(parents=True)
+    (out / "mssg" / "metrics.jsonl").write_text(json.dumps({"type": "train", "step": 100, "elapsed_s": 40.0,
+                                                            "cpu_s": 70.0}) + "\n")
     assert quickstart.main(["--out", str(out), "--max-steps", "100"]) == 0
-    assert (out / "table.md").is_file()
+    assert "training cost: 100 steps, 40 s wall, 70 s CPU, 2.50 steps/s" in (out / "table.md").read_text()
     after = {p.name: hashlib.sha1(p.read_bytes()).hexdigest() for p in docs.glob("*.png")}
     assert after == before, "the main job must not touch docs/images"
 

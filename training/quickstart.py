@@ -99,6 +99,15 @@ def language_line(plain: dict, shuffled: dict) -> str:
             f"({kept:.0f} % kept; the bar is <= 50 %).")
 
 
+def cost_line(run: Path) -> str:
+    """The training run's steps, wall and CPU seconds and steps/s (training.report cost, from its metrics.jsonl)."""
+    from training.report import training_cost
+
+    c = training_cost(run)
+    return (f"training cost: {c['steps']} steps, {c['wall_s']:.0f} s wall, {c['cpu_s']:.0f} s CPU, "
+            f"{c['steps_per_s']:.2f} steps/s")
+
+
 def publish_readme_pictures(gallery: Path, drawn: dict, target: Path | None) -> None:
     """With --readme-pictures DIR only: copy one success and one failure case there (training.gallery)."""
     if target is None or not target.is_dir():
@@ -198,6 +207,7 @@ def _main(argv=None) -> int:
         f"machine: 2048^2 fp32 matmul {gflops:.0f} GFLOP/s; trained {plan['steps']} steps ({plan['source']}"
         + (f", {plan['steps_per_s']} steps/s" if "steps_per_s" in plan else "")
         + f"); reproduce with `python -m training.quickstart --max-steps {plan['steps']}`",
+        cost_line(run),
     ])
     (out / "table.md").write_text(table + "\n")
     print("\n" + table + "\n")

@@ -483,7 +483,7 @@ def main(argv=None) -> int:
 def _tables_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m training.report", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--runs", nargs="+", required=True, type=Path, help="training run folders")
+    p.add_argument("--runs", nargs="+", default=[], type=Path, help="training run folders (optional with --sweep)")
     p.add_argument("--eval", dest="evals", nargs="+", default=["val.json"], metavar="NAME",
                    help="evaluated sets: RUN/NAME, training.evaluate --json results (val.json: training's own)")
     p.add_argument("--baseline", default="MSSG", help="the method label the paired differences are taken against")
@@ -537,11 +537,15 @@ def _main(argv=None) -> int:
                                              args.radius))
             _write(landing_table(labels, counts, args.tag or None, args.radius), args.out)
         return 0
-    args = _tables_parser().parse_args(argv)
+    parser = _tables_parser()
+    args = parser.parse_args(argv)
+    if not args.runs and not args.sweeps:
+        parser.error("give --runs and/or --sweep")
     groups = group_runs([read_run(r, args.evals) for r in args.runs])
-    if not groups:
+    if args.runs and not groups:
         raise ValueError("none of --runs is a grounding method")
-    text, data = render(groups, args.evals, args.baseline, args.tags, args.sweeps)
+    evals = args.evals if groups else []
+    text, data = render(groups, evals, args.baseline, args.tags, args.sweeps)
     shown = [a for i, a in enumerate(argv) if a not in ("--out", "--json") and (i == 0 or argv[i - 1] not in
                                                                                 ("--out", "--json"))]
     header = ("# Results\n\nRendered by `python -m training.report " + " ".join(shown) + "` from the runs' JSON files; "

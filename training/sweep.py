@@ -33,9 +33,15 @@ def final_eval(run: Path) -> dict | None:
     return evals[-1] if evals else None
 
 
-def sweep_markdown(key: str, rows: list[dict]) -> str:
+def sweep_markdown(key: str, rows: list[dict], values=None) -> str:
+    """One line per swept value (``values``, default those of ``rows``); a value without a finished run says so."""
     lines = [f"| {key} | BEV AP@A | BEV AP@B | 3D AP@A | 3D AP@B | steps |", "|---|---|---|---|---|---|"]
-    for row in rows:
+    by_value = {str(row["value"]): row for row in rows}
+    for value in (values if values is not None else list(by_value)):
+        row = by_value.get(str(value))
+        if row is None:
+            lines.append(f"| {value} | not finished | | | | |")
+            continue
         r = row["eval"]
         lines.append(f"| {row['value']} | {r['bev_ap']['A']:.1f} | {r['bev_ap']['B']:.1f} | {r['3d_ap']['A']:.1f} | "
                      f"{r['3d_ap']['B']:.1f} | {r['step']} |")
@@ -114,7 +120,7 @@ def _main(argv=None) -> int:
     rows = [dict(r, step=r["eval"]["step"]) for r in rows if r["eval"] is not None]
     (args.out / "sweep.json").write_text(json.dumps({"key": args.key, "config": args.config, "values": args.values,
                                                      "rows": rows}, indent=1))
-    table = sweep_markdown(args.key, rows)
+    table = sweep_markdown(args.key, rows, args.values)
     (args.out / "sweep.md").write_text(table + "\n")
     print("\n" + table + "\n")
     if failed:

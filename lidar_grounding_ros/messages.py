@@ -37,6 +37,8 @@ _MESSAGES = {
     "CompressedImage": "sensor_msgs/msg/CompressedImage", "RegionOfInterest": "sensor_msgs/msg/RegionOfInterest",
     "Marker": "visualization_msgs/msg/Marker", "MarkerArray": "visualization_msgs/msg/MarkerArray",
     "MeshFile": "visualization_msgs/msg/MeshFile",
+    "Odometry": "nav_msgs/msg/Odometry", "PoseWithCovariance": "geometry_msgs/msg/PoseWithCovariance",
+    "TwistWithCovariance": "geometry_msgs/msg/TwistWithCovariance", "Twist": "geometry_msgs/msg/Twist",
 }
 
 
@@ -194,3 +196,16 @@ def matrix_msg(types, matrix: np.ndarray):
                                          types.MultiArrayDimension(label="cols", size=cols, stride=cols)],
                                     data_offset=0)
     return types.Float64MultiArray(layout=layout, data=types.f64(matrix))
+
+
+def odometry_msg(types, header, child_frame_id: str, translation, rotation_wxyz):
+    """A nav_msgs/Odometry holding a pose only (header frame <- child frame; zero twist, zero covariance),
+    e.g. a nuScenes ego pose: translation (3,), rotation (w, x, y, z)."""
+    w, x, y, z = (float(v) for v in rotation_wxyz)
+    tx, ty, tz = (float(v) for v in translation)
+    pose = types.Pose(position=types.Point(x=tx, y=ty, z=tz), orientation=types.Quaternion(x=x, y=y, z=z, w=w))
+    zero = types.Vector3(x=0.0, y=0.0, z=0.0)
+    return types.Odometry(header=header, child_frame_id=child_frame_id,
+                          pose=types.PoseWithCovariance(pose=pose, covariance=types.f64_fixed(np.zeros(36))),
+                          twist=types.TwistWithCovariance(twist=types.Twist(linear=zero, angular=zero),
+                                                          covariance=types.f64_fixed(np.zeros(36))))

@@ -7,6 +7,8 @@
   lives. A publisher must be transient-local too, or DDS reports incompatible QoS and nothing arrives.
 - ``MARKER_QOS`` (reliable, volatile, keep last 10): ``grounding/marker`` and ``grounding/markers``,
   and any other topic a tool replays.
+- ``ODOM_QOS`` (best effort, volatile, keep last 50): ``odom`` (nav_msgs/Odometry); best effort matches a
+  reliable publisher as well as a best-effort one, and the grounder keeps its own pose history.
 - ``DIAGNOSTICS_QOS`` (reliable, volatile, keep last 10, as ``diagnostic_updater`` publishes): ``/diagnostics``
   and ``grounding/processing_time_ms``.
 
@@ -23,6 +25,8 @@ SENSOR_QOS = qos_profile_sensor_data
 COMMAND_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 MARKER_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+ODOM_QOS = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
 DIAGNOSTICS_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
 

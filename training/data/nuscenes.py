@@ -313,6 +313,27 @@ class Talk2CarDataset(torch.utils.data.Dataset):
         its points: the detector tools group commands by keyframe to run once per frame."""
         return self._keyframes[index]
 
+    def keyframe_of_sample(self, sample_token: str) -> "_Keyframe":
+        """Any keyframe of the dataroot by its sample token, resolved as a command's (calibration, sweeps,
+        ``all_boxes`` with ``with_all_boxes``), e.g. the later keyframes of a command's scene; cached."""
+        cache = self.__dict__.setdefault("_by_sample", {})
+        if sample_token not in cache:
+            sample = self.nusc.get("sample", sample_token)
+            for channel in (LIDAR_CHANNEL, CAMERA_CHANNEL):
+                if channel not in sample["data"]:
+                    raise KeyError(f"sample {sample_token} has no {channel} sample_data")
+            cache[sample_token] = self._resolve_keyframe(self.nusc.get("sample_data", sample["data"][CAMERA_CHANNEL]),
+                                                         self.nusc.get("sample_data", sample["data"][LIDAR_CHANNEL]))
+        return cache[sample_token]
+
+    def points_of(self, key: "_Keyframe") -> np.ndarray:
+        """A keyframe's points as ``__getitem__`` gives them (sweeps, then the front-camera filter; no
+        augmentation)."""
+        points = self._read_points(key)
+        if self.front_camera_filter:
+            points = points[front_camera_mask(points, key.lidar2cam, key.cam_intrinsic, key.image_size)]
+        return points
+
     def set_epoch(self, epoch: int) -> None:
         """Reseed the augmentation for a new epoch (only matters when ``seed`` is set)."""
         self.epoch = int(epoch)

@@ -425,3 +425,28 @@ def test_cli_help_and_bad_arguments():
     bad = subprocess.run([sys.executable, "-m", "training.sim", "--out", "/tmp/x", "--train", "0"],
                          capture_output=True, text=True, cwd=REPO, env=env)
     assert bad.returncode != 0 and "--train" in bad.stderr
+
+
+def test_more_commands_per_keyframe_on_fewer_scenes(sim_dataroot, tmp_path):
+    """--commands-per-keyframe asks more commands of each keyframe (re-wording targets as needed): more
+    grounding data from the same, expensive, scenes; every command text is still unique."""
+    import collections
+    import json
+    import subprocess
+    import sys
+
+    def per_keyframe(root):
+        commands = json.loads((root / "talk2car" / "train_commands.json").read_text())["commands"]
+        counts = collections.Counter(c["sample_token"] for c in commands)
+        return commands, sum(counts.values()) / len(counts)
+
+    out = tmp_path / "dense"
+    subprocess.run([sys.executable, "-m", "training.sim", "--out", str(out), "--train", "40", "--val", "10",
+                    "--commands-per-keyframe", "10", "16", "--quiet"], check=True, timeout=600)
+    dense, dense_rate = per_keyframe(out)
+    _, default_rate = per_keyframe(sim_dataroot)
+    assert len(dense) == 40 and dense_rate > 1.5 * default_rate
+    assert len({c["command"] for c in dense}) == len(dense)
+    bad = subprocess.run([sys.executable, "-m", "training.sim", "--out", str(tmp_path / "bad"), "--train", "4",
+                          "--commands-per-keyframe", "5", "5"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "lo < hi" in bad.stderr

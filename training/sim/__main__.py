@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from training.sim.dataroot import DEFAULT_TRAIN, DEFAULT_VAL, generate_dataroot
+from training.sim.generate import COMMANDS_PER_SAMPLE
 
 log = logging.getLogger("training.sim")
 
@@ -46,6 +47,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--val", type=_positive, default=DEFAULT_VAL, help="number of val commands")
     p.add_argument("--workers", type=_positive, default=None,
                    help="processes (parallel over scenes); default: the CPUs available, at most 8")
+    p.add_argument("--commands-per-keyframe", type=_positive, nargs=2, metavar=("LO", "HI"),
+                   default=list(COMMANDS_PER_SAMPLE),
+                   help="commands asked of each keyframe, drawn in [LO, HI): more commands on the same scenes cost "
+                        "almost nothing (the scenes are the expensive part); each target is then re-worded as often "
+                        "as needed")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, warnings only")
     return p.parse_args(argv)
 
@@ -62,7 +68,7 @@ def _main(argv=None) -> int:
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     summary = generate_dataroot(args.out, seed=args.seed, n_train=args.train, n_val=args.val, workers=args.workers,
-                                progress=not args.quiet)
+                                progress=not args.quiet, commands_per_keyframe=tuple(args.commands_per_keyframe))
     log.info("wrote %s: %s", args.out, summary.one_line())
     return 0
 

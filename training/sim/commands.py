@@ -481,11 +481,11 @@ TARGET_WEIGHT = {"car": 1.0, "pedestrian": 1.1, "truck": 1.4, "bus": 1.5, "motor
 
 
 def make_commands(referable: list[ObjectView], objects: list[ObjectView], n: int,
-                  rng: np.random.Generator, taken: Optional[set] = None) -> list[Command]:
+                  rng: np.random.Generator, taken: Optional[set] = None, wordings: int = 2) -> list[Command]:
     """Up to ``n`` commands about the referable objects of one image, each unique in wording.
 
     Distinct targets first; when there are fewer targets than ``n``, further commands re-word a
-    target with another of its minimal programs.
+    target with another of its minimal programs, up to ``wordings`` commands per target.
     """
     taken = set() if taken is None else taken
     if not referable:
@@ -494,7 +494,7 @@ def make_commands(referable: list[ObjectView], objects: list[ObjectView], n: int
     order = [int(i) for i in rng.choice(len(referable), size=len(referable), replace=False, p=w / w.sum())]
     programs = {}
     out = []
-    for i in itertools.chain(order, order):
+    for i in itertools.chain(*[order] * int(wordings)):
         if len(out) >= n:
             break
         target = referable[i]

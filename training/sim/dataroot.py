@@ -26,8 +26,6 @@ log = logging.getLogger(__name__)
 
 DEFAULT_TRAIN = 2000
 DEFAULT_VAL = 400
-# Planning estimate of commands per scene (keyframes x commands asked x share that find a target).
-EXPECTED_COMMANDS_PER_SCENE = np.mean(SAMPLES_PER_SCENE) * np.mean(COMMANDS_PER_SAMPLE) * 0.85
 OUTPUTS = (W.VERSION, "samples/LIDAR_TOP", "samples/CAM_FRONT", "maps", "talk2car", "sim")
 
 
@@ -77,11 +75,19 @@ def default_workers() -> int:
 
 
 def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_val: int = DEFAULT_VAL,
-                      workers: int | None = None, progress: bool = True) -> Summary:
-    """Write the dataroot; returns a summary. Same arguments, same bytes (any ``workers``)."""
+                      workers: int | None = None, progress: bool = True,
+                      commands_per_keyframe: tuple[int, int] = COMMANDS_PER_SAMPLE) -> Summary:
+    """Write the dataroot; returns a summary. Same arguments, same bytes (any ``workers``).
+    ``commands_per_keyframe`` (lo, hi): commands asked of each keyframe, drawn in [lo, hi) (more commands on
+    the same scenes cost almost nothing: the scenes are the expensive part)."""
     dataroot = Path(dataroot)
     if n_train <= 0 or n_val <= 0:
         raise ValueError(f"need positive command counts, got train={n_train} val={n_val}")
+    lo, hi = (int(v) for v in commands_per_keyframe)
+    if not 1 <= lo < hi:
+        raise ValueError(f"commands per keyframe must be 1 <= lo < hi, got {commands_per_keyframe}")
+    # planning estimate of commands per scene: keyframes x commands asked x share that find a target
+    per_scene = np.mean(SAMPLES_PER_SCENE) * np.mean((lo, hi)) * 0.85
     if dataroot.exists() and not dataroot.is_dir():
         raise NotADirectoryError(f"the output dataroot {dataroot} exists and is not a directory")
     workers = workers or default_workers()
@@ -98,7 +104,7 @@ def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_v
     ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
     if "forkserver" in methods:
         ctx.set_forkserver_preload(["training.sim.generate"])
-    planned = sum(math.ceil(n / EXPECTED_COMMANDS_PER_SCENE) for n in wanted.values())
+    planned = sum(math.ceil(n / per_scene) for n in wanted.values())
     log.info("simulating ~%d scenes (%d train / %d val commands, seed %d) into %s with %d worker(s)",
              planned, n_train, n_val, seed, dataroot, workers)
     bar = tqdm(total=planned, unit="scene", desc="simulating", disable=not progress)
@@ -109,12 +115,12 @@ def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_v
                 missing = n - got[split]
                 if missing <= 0:
                     continue
-                count = max(1, math.ceil(missing / EXPECTED_COMMANDS_PER_SCENE))
+                count = max(1, math.ceil(missing / per_scene))
                 first = len(results[split])
                 if first + count > len(names[split]):
                     raise ValueError(f"--{split} {n} needs more scenes than the {len(names[split])} nuScenes "
                                      f"{split} scene names; ask for fewer commands")
-                jobs += [SceneJob(seed, split, i, names[split][i]) for i in range(first, first + count)]
+                jobs += [SceneJob(seed, split, i, names[split][i], (lo, hi)) for i in range(first, first + count)]
             if not jobs:
                 break
             if bar.n + len(jobs) > bar.total:

@@ -44,6 +44,7 @@ class SceneJob:
     split: str          # "train" or "val"
     index: int          # position among the split's scenes
     name: str           # a real nuScenes scene name of that split
+    commands_per_sample: tuple = COMMANDS_PER_SAMPLE  # commands asked of each keyframe, [lo, hi)
 
 
 @dataclass
@@ -250,9 +251,11 @@ def simulate_scene(job: SceneJob, dataroot: Path) -> SceneResult:
                     and REFER_DEPTH_M[0] <= cam_box.center[2] and view.distance <= REFER_DEPTH_M[1]):
                 referable.append((view, cam_box, corners))
 
-        n_cmd = int(rng.integers(*COMMANDS_PER_SAMPLE))
+        n_cmd = int(rng.integers(*job.commands_per_sample))
         by_token = {v.token: (cb, cr) for v, cb, cr in referable}
-        for c in make_commands([v for v, _, _ in referable], views, n_cmd, rng, taken_texts):
+        # more commands than the default ask re-word each target as often as needed (the default keeps two)
+        wordings = 2 if tuple(job.commands_per_sample) == COMMANDS_PER_SAMPLE else max(2, job.commands_per_sample[1])
+        for c in make_commands([v for v, _, _ in referable], views, n_cmd, rng, taken_texts, wordings):
             cam_box, corners = by_token[c.target.token]
             cmd_token = tok("command", k, c.target.token, c.text)
             res.commands.append(W.talk2car_entry(

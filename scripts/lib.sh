@@ -10,18 +10,19 @@ train() {  # train NAME CONFIG [args...]: one training run into $OUT/NAME, skipp
   touch "$OUT/$name/done"
 }
 
-evaluate_val() {  # evaluate_val NAME: RUN/val.json (+ predictions); training writes both, older runs get them here
-  local run="$OUT/$1"
-  [ -f "$run/val.json" ] && [ -f "$run/val_predictions.json" ] && return
+evaluate_val() {  # evaluate_val NAME: RUN/val.json, val_per_command.json, val_predictions.json (training writes
+  local run="$OUT/$1"  # them at its end; runs trained before that get them here)
+  [ -f "$run/val.json" ] && [ -f "$run/val_per_command.json" ] && [ -f "$run/val_predictions.json" ] && return
   "$PY" -m training.evaluate --checkpoint "$run/model" --dataroot "$D" --split val --json "$run/val.json" \
-    --predictions-out "$run/val_predictions.json"
+    --per-command-out "$run/val_per_command.json" --predictions-out "$run/val_predictions.json"
 }
 
-evaluate_heldout() {  # evaluate_heldout NAME HELDOUT_DATAROOT: RUN/heldout.json and RUN/heldout_predictions.json
-  local run="$OUT/$1"
-  [ -f "$run/heldout.json" ] && [ -f "$run/heldout_predictions.json" ] && return
+evaluate_heldout() {  # evaluate_heldout NAME HELDOUT_DATAROOT: RUN/heldout.json, heldout_per_command.json and
+  local run="$OUT/$1"  # heldout_predictions.json
+  [ -f "$run/heldout.json" ] && [ -f "$run/heldout_per_command.json" ] && [ -f "$run/heldout_predictions.json" ] \
+    && return
   "$PY" -m training.evaluate --checkpoint "$run/model" --dataroot "$2" --split val --json "$run/heldout.json" \
-    --predictions-out "$run/heldout_predictions.json"
+    --per-command-out "$run/heldout_per_command.json" --predictions-out "$run/heldout_predictions.json"
 }
 
 print_cost() {  # print_cost RUN...: training steps, wall and CPU seconds, steps/s per run (training.report cost)

@@ -4,8 +4,8 @@
 #   D=/path/to/dataroot OUT=runs/cmp PY=python bash scripts/reproduce_comparison.sh
 # Every step is skipped when its output exists, so a rerun resumes. About 2.5 h on 2 CPU cores, run one by one;
 # the runs of one stage are independent, so on a bigger machine they can run side by side.
-# Every grounding run keeps what training.report needs: RUN/val.json and RUN/heldout.json (evaluate --json, with
-# per-command rows) and RUN/val_predictions.json, RUN/heldout_predictions.json. OUT/results.md is the report
+# Every grounding run keeps what training.report needs: RUN/{val,heldout}.json (evaluate --json),
+# RUN/{val,heldout}_per_command.json (--per-command-out) and RUN/{val,heldout}_predictions.json. OUT/results.md is the report
 # (AP tables, paired differences against MSSG with their standard errors, tags, the gamma sweep); it ends by
 # printing each run's steps, CPU time and steps/s, and the CPU time of the whole script.
 set -euo pipefail

@@ -120,14 +120,15 @@ def test_no_val_command_reaches_checkpoint_selection(two_scene_dataroot, tmp_pat
     best = max(evals[:-1], key=lambda r: r["bev_ap"]["A"])  # ties: the first (strictly better replaces)
     assert evals[-1]["step"] == best["step"] and evals[-1]["model"] == "best_dev"
     saved = json.loads((run / "val.json").read_text())
-    assert saved["bev_ap"] == result["bev_ap"] and {r["command_token"] for r in saved["per_command"]} == report[1]
+    rows = json.loads((run / "val_per_command.json").read_text())
+    assert saved["bev_ap"] == result["bev_ap"] and {r["command_token"] for r in rows} == report[1]
     assert len(json.loads((run / "val_predictions.json").read_text())) == len(report[1])
 
     # training.evaluate --split dev on the checkpoint is exactly that dev split
-    out = tmp_path / "dev.json"
+    out = tmp_path / "dev_per_command.json"
     assert evaluate_main(["--checkpoint", str(run / "model"), "--dataroot", str(two_scene_dataroot),
-                          "--split", "dev", "--json", str(out)]) == 0
-    assert {r["command_token"] for r in json.loads(out.read_text())["per_command"]} == dev
+                          "--split", "dev", "--json", str(tmp_path / "dev.json"), "--per-command-out", str(out)]) == 0
+    assert {r["command_token"] for r in json.loads(out.read_text())} == dev
 
 
 def test_without_a_dev_split_the_model_is_the_last_checkpoint_and_periodic_eval_is_refused(

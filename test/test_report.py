@@ -37,9 +37,12 @@ def _rows(bev_a: list[int], tokens=TOKENS) -> list[dict]:
     return rows
 
 
-def _result(bev_a: list[int], tokens=TOKENS, per_command: bool = True) -> dict:
+def _write_eval(run: Path, name: str, bev_a: list[int], tokens=TOKENS, per_command: bool = True) -> None:
+    """RUN/NAME.json as training.evaluate --json writes it, and RUN/NAME_per_command.json (--per-command-out)."""
     rows = _rows(bev_a, tokens)
-    return {**summarize(rows), **({"per_command": rows} if per_command else {})}
+    (run / f"{name}.json").write_text(json.dumps(summarize(rows), indent=1) + "\n")
+    if per_command:
+        (run / f"{name}_per_command.json").write_text(json.dumps(rows, indent=1) + "\n")
 
 
 RUNS = {  # folder: (config, val BEV@A pattern, held-out pattern or None, val with per-command rows)
@@ -62,10 +65,9 @@ def make_fixtures(folder: Path = FIXTURES) -> None:
         run = folder / name
         run.mkdir(parents=True)
         (run / "config.json").write_text(json.dumps(config, indent=1) + "\n")
-        (run / "val.json").write_text(json.dumps({**_result(val, per_command=per_command), "split": "val"}, indent=1)
-                                      + "\n")
+        _write_eval(run, "val", val, per_command=per_command)
         if heldout is not None:
-            (run / "heldout.json").write_text(json.dumps(_result(heldout, TOKENS[:6]), indent=1) + "\n")
+            _write_eval(run, "heldout", heldout, TOKENS[:6])
         else:  # a run without a held-out evaluation copies its val one, so that every run has both sets
             shutil.copyfile(run / "val.json", run / "heldout.json")
         (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in [
@@ -75,7 +77,7 @@ def make_fixtures(folder: Path = FIXTURES) -> None:
             {"type": "train", "step": 30, "elapsed_s": 10.0, "cpu_s": 20.0}]))
     sweep = folder / "gamma"
     sweep.mkdir()
-    evaluation = {k: v for k, v in _result([1, 0, 1, 0, 1, 0, 0, 0], per_command=False).items()}
+    evaluation = summarize(_rows([1, 0, 1, 0, 1, 0, 0, 0]))
     (sweep / "sweep.json").write_text(json.dumps({"key": "model.loss.gamma", "config": "mssg_sim.yaml",
                                                   "values": ["0.1", "0.4", "1.0"],
                                                   "rows": [{"value": "0.1", "run": "x", "eval": evaluation, "step": 20},
@@ -180,7 +182,8 @@ def test_colour_and_landing_subcommands_on_a_simulated_dataroot(sim_dataroot, tm
     (run / "heldout_predictions.json").write_text(json.dumps(predictions))
     rows = [{"command_token": c.command_token, "category": c.super_class, "tags": list(c.tags), "bev_iou": 1.0,
              "iou3d": 1.0, "correct": {"bev": {"A": True, "B": True}, "3d": {"A": True, "B": True}}} for c in val.commands]
-    (run / "heldout.json").write_text(json.dumps({**summarize(rows), "per_command": rows}))
+    (run / "heldout.json").write_text(json.dumps(summarize(rows)))
+    (run / "heldout_per_command.json").write_text(json.dumps(rows))
     far = tmp_path / "far"
     shutil.copytree(run, far)
     (far / "heldout_predictions.json").write_text(json.dumps(

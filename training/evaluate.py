@@ -1,12 +1,13 @@
 """Score grounding predictions with the paper's metrics (MSSG Table 2: BEV / 3D AP at IoU types A and B).
 
-    python -m training.evaluate --predictions P.json --annotations ANN.json [--json OUT.json]
+    python -m training.evaluate --predictions P.json --annotations ANN.json [--json OUT.json] [--per-command-out R.json]
     python -m training.evaluate --checkpoint MODEL_DIR --dataroot D [--version V] --split val [--commands F]
-        [--shuffle-commands] --json OUT [--predictions-out P.json]
+        [--shuffle-commands] --json OUT [--predictions-out P.json] [--per-command-out R.json]
 
 ``--split dev`` is the dev split a checkpoint's config carves from train (``data.dev_fraction``), exactly the
-commands training selected the checkpoint on. The --json result holds ``per_command`` too (one row per
-command: token, category, tags, IoUs, correct at A/B), which ``training.report`` pairs across runs.
+commands training selected the checkpoint on. ``--per-command-out`` writes one row per command (token, category,
+tags, IoUs, correct at A/B: ``training.metrics.per_command_results``), which ``training.report`` pairs across
+runs; by its convention it sits beside the --json file as ``NAME_per_command.json``.
 
 The scoring itself lives in training/metrics.py (pure functions); this module only reads files,
 prints the tables and writes the JSON, so other modes (e.g. scoring a checkpoint) can reuse
@@ -69,7 +70,16 @@ def build_parser() -> argparse.ArgumentParser:
     ckpt.add_argument("--limit", type=int, help="only the first N commands")
     parser.add_argument("--json", metavar="OUT.json", help="also write the full result (overall, per class, "
                                                            "class mean, per tag) to this JSON file")
+    parser.add_argument("--per-command-out", metavar="R.json",
+                        help="also write each command's result (token, category, tags, BEV/3D IoU, correct at A/B), "
+                             "the rows training.report pairs across runs (e.g. heldout_per_command.json)")
     return parser
+
+
+def write_per_command(rows: list[dict], path) -> None:
+    if path:
+        write_json(rows, path)
+        log.info("wrote %d per-command rows to %s", len(rows), path)
 
 
 def report(result: dict, json_path=None) -> None:
@@ -113,8 +123,8 @@ def evaluate_checkpoint(args) -> dict:
         write_json(predictions, args.predictions_out)
         log.info("wrote %d predictions to %s", len(predictions), args.predictions_out)
     rows = per_command_results(predictions, annotations)
-    return {**summarize(rows), "split": args.split, "shuffled_commands": bool(args.shuffle_commands),
-            "per_command": rows}
+    write_per_command(rows, args.per_command_out)
+    return summarize(rows)
 
 
 def main(argv=None) -> int:
@@ -140,7 +150,8 @@ def _main(argv=None) -> int:
     annotations = load_json_list(args.annotations, "annotations")
     rows = per_command_results(predictions, annotations, prediction_source=args.predictions,
                                annotation_source=args.annotations)
-    report({**summarize(rows), "per_command": rows}, args.json)
+    write_per_command(rows, args.per_command_out)
+    report(summarize(rows), args.json)
     return 0
 
 

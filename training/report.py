@@ -8,8 +8,9 @@
 
 Each RUN is a ``training.train`` folder. ``--eval NAME`` names one evaluated set per name: ``RUN/NAME``, a
 ``training.evaluate --json`` result (``val.json`` is the one training writes at its end; ``heldout.json`` the
-comparison script's held-out dataroot). Its ``per_command`` rows (one per command: correct at A / B in BEV and
-3D) give the paired differences; a result without them (older runs) still gives its AP columns.
+comparison script's held-out dataroot), and beside it ``RUN/STEM_per_command.json`` (``training.evaluate
+--per-command-out``: one row per command, correct at A / B in BEV and 3D), which gives the paired differences; a
+set without it (older runs) still gives its AP columns.
 
 Tables (markdown, printed and written to --out):
 - **AP per method**, per evaluated set: BEV AP and 3D AP at @A and @B, the per-class mean of BEV AP@A, and
@@ -97,6 +98,9 @@ def read_eval(run: Path, name: str) -> dict:
         raise FileNotFoundError(f"{run}: {path} is missing (training.evaluate --checkpoint {run}/model ... --json {path})")
     if "bev_ap" not in result or "3d_ap" not in result:
         raise ValueError(f"{path} lacks bev_ap/3d_ap (not a training.evaluate --json result)")
+    rows = run / f"{Path(name).stem}_per_command.json"
+    if "per_command" not in result and rows.is_file():
+        result = {**result, "per_command": _read_json(rows, "per-command results")}
     return result
 
 

@@ -7,9 +7,9 @@ Writes RUN/metrics.jsonl (one JSON record per log step and per evaluation), RUN/
 model.safetensors: the last checkpoint, or with ``data.dev_fraction`` the best by BEV AP@A on the dev split,
 scene-disjoint from train and never val) and RUN/last/ (the latest checkpoint plus optimizer/scheduler/step
 state, so --resume continues at the step where a killed run stopped). Once RUN/model is fixed it is evaluated
-on val, once: the last ``eval`` record (``"split": "val"``), RUN/val.json (the training.evaluate --json result,
-with ``per_command``) and RUN/val_predictions.json. Periodic evaluations (``train.eval_every_epochs``) run on
-dev and need ``data.dev_fraction``.
+on val, once: the last ``eval`` record (``"split": "val"``), RUN/val.json (as training.evaluate --json writes it),
+RUN/val_per_command.json (as its --per-command-out writes it) and RUN/val_predictions.json. Periodic evaluations
+(``train.eval_every_epochs``) run on dev and need ``data.dev_fraction``.
 """
 from __future__ import annotations
 
@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "with _base_ and any key can be overridden with --set. RUN/model/ is the last checkpoint, or "
                     "with data.dev_fraction the best by BEV AP@A on the dev split (scene-disjoint, carved from "
                     "train; evaluated every train.eval_every_epochs epochs and at the end), never selected on val; "
-                    "it is then evaluated on val once (RUN/val.json, RUN/val_predictions.json); the "
+                    "it is then evaluated on val once (RUN/val.json, val_per_command.json, val_predictions.json); the "
                     "latest state in RUN/last/ for --resume.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--config", required=True, help="config YAML: a path or a name in training/configs (mssg_sim.yaml)")
@@ -364,8 +364,8 @@ def train(args) -> dict:
         result, predictions, rows = evaluate_split(model, val_set, config, device, progress, "val")
         metrics.write({"type": "eval", "step": best_step, "epoch": step // steps_per_epoch, "split": "val",
                        "model": selected, **result})
-        write_json({**result, "split": "val", "step": best_step, "model": selected, "per_command": rows},
-                   out / "val.json")
+        write_json(result, out / "val.json")
+        write_json(rows, out / "val_per_command.json")
         write_json(predictions, out / "val_predictions.json")
         print(format_tables(result))
         how = "last checkpoint" if dev_set is None else f"best on dev, BEV AP@A {best:.2f}"

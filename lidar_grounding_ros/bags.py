@@ -16,6 +16,19 @@ Topics of a grounding bag (one time slot per command, in the command file's orde
 The bag's metadata ``custom_data`` holds ``lidar_to_camera`` (JSON, 16 floats): the static
 calibrated extrinsic (LiDAR -> ego -> CAM_FRONT, no ego motion) of the first command's log, for a
 node given the extrinsic as a parameter.
+
+A **scene bag** (``make_bag --scene``, the temporal benchmark) has one pass per command through its scene:
+every keyframe from the command's to its last evaluated one (``training.data.temporal``), one slot each, with
+the topics above per keyframe (the command only in the first slot, so each pass is a new track) plus
+
+- ``/odom`` (nav_msgs/Odometry): the keyframe's ego pose (frame ``map`` <- ``base_link``), stamp = the LiDAR
+  timestamp, before the cloud;
+- ``/LIDAR_TOP/lidar_to_base`` (std_msgs/Float64MultiArray, latched): LIDAR_TOP -> ego of the pass's log, first
+  in the pass;
+- ``/ground_truth`` only on the evaluated keyframes; its text also holds ``sample_token``, ``offset``,
+  ``instance_token``, ``annotation_token`` and ``objects`` (every annotated object of the keyframe:
+  ``instance_token``, ``category``, ``center``, ``size``, ``yaw``), so the per-frame GT JSON is rebuilt from the
+  bag. ``custom_data`` adds ``lidar_to_base`` (the first pass's) and ``scene_frames`` (K).
 """
 from __future__ import annotations
 
@@ -31,6 +44,11 @@ MARKER_TOPIC = "/grounding/marker"
 MARKERS_TOPIC = "/grounding/markers"
 EXTRINSIC_KEY = "lidar_to_camera"
 LIDAR_FRAME, CAMERA_FRAME = "LIDAR_TOP", "CAM_FRONT"
+ODOM_TOPIC = "/odom"
+LIDAR_TO_BASE_TOPIC = "/LIDAR_TOP/lidar_to_base"
+LIDAR_TO_BASE_KEY = "lidar_to_base"
+SCENE_FRAMES_KEY = "scene_frames"
+ODOM_FRAME, BASE_FRAME = "map", "base_link"
 
 # Latched (transient-local, depth 1) topics: a subscriber that joins late still gets the last value.
 LATCHED_TYPES = {"std_msgs/msg/String", "std_msgs/msg/Float64MultiArray"}

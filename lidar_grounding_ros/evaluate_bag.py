@@ -9,6 +9,12 @@ cloud's) and the command text in the marker; two commands on one sample have the
 the text tells them apart. The annotation records come from the ``/ground_truth`` markers (the loader's
 own records, see lidar_grounding_ros/bags.py), the scores from ``training.metrics.evaluate_predictions``,
 so the JSON has the format of ``training.evaluate``. Commands without a marker count as wrong.
+
+A scene bag (``make_bag --scene``, its ``/ground_truth`` markers carry ``sample_token`` and ``offset``) is scored
+with the temporal metrics instead (``training.temporal_metrics``: per-offset AP, switch rate, track rate; the
+JSON of ``training.evaluate_temporal``): each evaluated keyframe's marker is paired the same way, the per-frame
+GT JSON is rebuilt from the ground-truth markers, and the markers of the hidden keyframes between evaluated
+ones are left unpaired.
 """
 from __future__ import annotations
 
@@ -77,10 +83,67 @@ def pair(ground_truth, predictions) -> tuple[list[dict], list[dict], dict]:
     return prediction_records, annotations, stats
 
 
+def temporal_ground_truth(bag: Path) -> tuple[list, dict]:
+    """A scene bag's ``/ground_truth``: ([((cloud stamp ns, command), (command_token, sample_token))] in bag order,
+    the per-frame GT JSON of ``training.data.temporal``)."""
+    from training.data.temporal import FORMAT
+
+    keys, commands, objects = [], {}, {}
+    frames = 0
+    for marker in _markers(bag, bags.GROUND_TRUTH_TOPIC):
+        payload = messages.marker_payload(marker)
+        missing = [k for k in ("command_token", "sample_token", "offset", "objects") if k not in payload]
+        if missing:
+            raise ValueError(f"{bag}: a {bags.GROUND_TRUTH_TOPIC} marker lacks {missing} (not a make_bag --scene bag)")
+        token = payload["command_token"]
+        keys.append(((messages.stamp_to_ns(marker.header.stamp), payload["command"]), (token, payload["sample_token"])))
+        entry = commands.setdefault(token, {k: payload[k] for k in ("command_token", "command", "category", "tags",
+                                                                     "instance_token")} | {"frames": []})
+        entry["frames"].append({k: payload[k] for k in ("offset", "sample_token", "timestamp", "annotation_token",
+                                                        "center", "size", "yaw")})
+        objects[payload["sample_token"]] = payload["objects"]
+        frames = max(frames, int(payload["offset"]))
+    if not keys:
+        raise ValueError(f"{bag} has no {bags.GROUND_TRUTH_TOPIC} markers")
+    return keys, {"format": FORMAT, "frames": frames, "commands": list(commands.values()), "keyframe_objects": objects}
+
+
+def is_scene_bag(bag: Path) -> bool:
+    for marker in _markers(Path(bag), bags.GROUND_TRUTH_TOPIC):
+        payload = messages.marker_payload(marker)
+        return "sample_token" in payload and "offset" in payload
+    return False
+
+
+def evaluate_scene_bag(out_bag, ground_truth_bag, topic: str = bags.MARKER_TOPIC):
+    """(evaluate_temporal JSON dict, prediction records keyed by command and sample token, stats)."""
+    from training.inference import box_record
+    from training.temporal_metrics import evaluate_temporal_predictions
+
+    keys, gt = temporal_ground_truth(Path(ground_truth_bag))
+    found = recorded_predictions(Path(out_bag), topic)
+    used = defaultdict(int)
+    predictions = []
+    for key, (command_token, sample_token) in keys:
+        candidates = found.get(key, [])
+        if used[key] < len(candidates):
+            box, score = candidates[used[key]]
+            predictions.append({**box_record(command_token, box, score), "sample_token": sample_token})
+        used[key] += 1
+    extra = sum(max(len(v) - used.get(k, 0), 0) for k, v in found.items())
+    stats = {"commands": len(gt["commands"]), "frames": len(keys), "paired": len(predictions),
+             "unpaired_markers": extra}
+    result = evaluate_temporal_predictions(predictions, gt, prediction_source=str(out_bag),
+                                           annotation_source=str(ground_truth_bag))
+    return result, predictions, stats
+
+
 def evaluate_bag(out_bag, ground_truth_bag, topic: str = bags.MARKER_TOPIC):
-    """(evaluate JSON dict, prediction records, stats)."""
+    """(evaluate JSON dict, prediction records, stats); a scene bag gets :func:`evaluate_scene_bag`."""
     from training.metrics import evaluate_predictions
 
+    if is_scene_bag(Path(ground_truth_bag)):
+        return evaluate_scene_bag(out_bag, ground_truth_bag, topic)
     predictions, annotations, stats = pair(ground_truth_records(Path(ground_truth_bag)),
                                            recorded_predictions(Path(out_bag), topic))
     result = evaluate_predictions(predictions, annotations, prediction_source=str(out_bag),
@@ -113,9 +176,19 @@ def _main(argv=None) -> int:
     from training.metrics import write_json
 
     result, predictions, stats = evaluate_bag(args.out_bag, args.ground_truth, args.topic)
-    log.info("%d commands, %d paired with a marker, %d markers paired with no command", stats["commands"],
-             stats["paired"], stats["unpaired_markers"])
-    report(result, args.json)
+    if "frames" in stats:  # a scene bag: the temporal metrics
+        from training.temporal_metrics import format_temporal
+
+        log.info("%d commands, %d of %d evaluated keyframes paired with a marker, %d markers paired with none "
+                 "(hidden keyframes between evaluated ones)", stats["commands"], stats["paired"], stats["frames"],
+                 stats["unpaired_markers"])
+        print(format_temporal({"recorded": result}))
+        if args.json:
+            write_json(result, args.json)
+    else:
+        log.info("%d commands, %d paired with a marker, %d markers paired with no command", stats["commands"],
+                 stats["paired"], stats["unpaired_markers"])
+        report(result, args.json)
     if args.predictions_out:
         write_json(predictions, args.predictions_out)
     return 0

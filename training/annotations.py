@@ -7,6 +7,11 @@ Each record is ``{"command_token", "command", "category" (super class), "center"
 "size": [w, l, h], "yaw", "tags": [...]}`` in the LIDAR_TOP frame of the command's sample, the box
 taken from CAM_FRONT by the paper's chain. Commands whose object maps to no detection class are
 dropped (and the count is logged). Only the tables are read, never a point cloud.
+
+``--frames-out FRAMES.json [--frames K]`` also writes the per-frame GT of the temporal benchmark
+(``training.evaluate_temporal``): each command's object in its keyframe (the record above) and in the next K
+keyframes of its scene where it is annotated and its centre projects into CAM_FRONT, each in that keyframe's
+LiDAR frame, plus every annotated object of those keyframes (format: ``training/data/temporal.py``).
 """
 from __future__ import annotations
 
@@ -37,7 +42,13 @@ def _main(argv=None) -> int:
                         help="table folder, e.g. v1.0-trainval (default: the dataroot's single v1.0-* folder)")
     parser.add_argument("--commands", required=True, type=Path, help="Talk2Car v1.1 command file (*_commands.json)")
     parser.add_argument("--out", required=True, type=Path, help="output JSON list of LiDAR-frame annotations")
+    parser.add_argument("--frames-out", type=Path, metavar="FRAMES.json",
+                        help="also write the per-frame GT of the temporal benchmark (training.evaluate_temporal)")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="with --frames-out: later keyframes per command (default 6)")
     args = parser.parse_args(argv)
+    if args.frames is not None and args.frames_out is None:
+        parser.error("--frames needs --frames-out")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
 
     nusc = load_nuscenes(args.dataroot, args.version)
@@ -46,6 +57,14 @@ def _main(argv=None) -> int:
     write_json_atomic(records, args.out)
     log.info("wrote %d annotations to %s (%d commands dropped: object maps to no detection class)",
              len(records), args.out, dataset.dropped)
+    if args.frames_out is not None:
+        from training.data.temporal import DEFAULT_FRAMES, frames_json, temporal_commands
+
+        frames = DEFAULT_FRAMES if args.frames is None else args.frames
+        gt = frames_json(dataset, temporal_commands(dataset, frames), frames)
+        write_json_atomic(gt, args.frames_out)
+        log.info("wrote the per-frame GT of %d commands (%d frames) to %s", len(gt["commands"]),
+                 sum(len(c["frames"]) for c in gt["commands"]), args.frames_out)
     return 0
 
 

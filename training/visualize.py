@@ -73,8 +73,11 @@ def _view(boxes: Sequence[np.ndarray]) -> tuple[float, float, float, float]:
     return cx - side / 2, cx + side / 2, cy - side / 2, cy + side / 2
 
 
-def _bev_panel(points: np.ndarray, boxes: Sequence[tuple[np.ndarray, tuple]], color_by: str) -> Image.Image:
-    x0, x1, y0, y1 = _view([b for b, _ in boxes])
+def _bev_panel(points: np.ndarray, boxes: Sequence[tuple[np.ndarray, tuple]], color_by: str,
+               paths: Sequence[tuple[np.ndarray, tuple]] = (), view=None) -> Image.Image:
+    """The top-down panel; ``paths`` are polylines ((N, 2) metres, colour) drawn under the boxes (e.g. an
+    object's track), ``view`` (x0, x1, y0, y1) fixes the window (default: the front view grown to the boxes)."""
+    x0, x1, y0, y1 = view if view is not None else _view([b for b, _ in boxes])
     scale = PANEL_SIZE / (x1 - x0)  # pixels per metre
 
     def to_px(xy: np.ndarray) -> np.ndarray:
@@ -108,6 +111,12 @@ def _bev_panel(points: np.ndarray, boxes: Sequence[tuple[np.ndarray, tuple]], co
         draw.text((2, row + 1), f"{value:.0f} m", fill=LABEL_COLOR, font=small)
     ego = to_px(bev_corners(np.array([0.0, 0.0, 0.0, 1.73, 4.08, 1.56, math.pi / 2])))  # a nuScenes ego car
     draw.polygon([tuple(p) for p in ego], outline=EGO_COLOR, width=2)
+    for xy, color in paths:
+        px = to_px(np.asarray(xy, dtype=np.float64).reshape(-1, 2))
+        if len(px) > 1:
+            draw.line([tuple(p) for p in px], fill=color, width=2)
+        for p in px:
+            draw.ellipse([p[0] - 3, p[1] - 3, p[0] + 3, p[1] + 3], outline=color, width=2)
     for box, color in boxes:
         box = np.asarray(box, dtype=np.float64)
         poly = to_px(bev_corners(box))

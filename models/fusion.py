@@ -11,6 +11,9 @@ Keys (``model.fusion``): ``channels`` (the fused width, default 128), ``bev_merg
 centre's LiDAR-frame x, y and range (in units of ``COORD_SCALE_M``) to the merged map before ``g``.
 Convolutions and window attention are translation invariant, so without them the model cannot tell
 "the car on the left" or "the nearest car" from any other car (not in the paper; CoordConv, Liu et al. 2018).
+``late`` (false, the paper): MSSG runs its WSA blocks on ``g(f_bev)`` before the text product instead of after
+it, so the context blocks run once per cloud and only the product and the head run per command (with grouped
+batches, many commands of a keyframe for little more than the cost of one; not in the paper).
 """
 from __future__ import annotations
 
@@ -38,8 +41,10 @@ def bev_coordinates(origin: Sequence[float], cell_size: Sequence[float], shape: 
 
 class TextBEVFusion(nn.Module):
     def __init__(self, bev_channels: Sequence[int], text_channels: int, channels: int = 128, bev_merge: str = "concat",
-                 bev_coords: bool = False, grid: tuple[Sequence[float], Sequence[float]] | None = None):
+                 bev_coords: bool = False, grid: tuple[Sequence[float], Sequence[float]] | None = None,
+                 late: bool = False):
         super().__init__()
+        self.late = bool(late)
         if bev_coords and grid is None:
             raise ValueError("model.fusion.bev_coords needs the BEV grid (origin, cell size) of the model")
         self.grid = (tuple(grid[0]), tuple(grid[1])) if bev_coords else None
@@ -58,6 +63,14 @@ class TextBEVFusion(nn.Module):
         self.out_channels = int(channels)
 
     def forward(self, bev_maps: Sequence[torch.Tensor], text: torch.Tensor) -> torch.Tensor:
+        return self.modulate(self.project(bev_maps), text)
+
+    def modulate(self, bev: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+        """``(f_text W_t) * bev``: the language part, one row of ``text`` per map of ``bev``."""
+        return self.text_proj(text)[:, :, None, None] * bev
+
+    def project(self, bev_maps: Sequence[torch.Tensor]) -> torch.Tensor:
+        """``g``: merge the BEV maps (+ the cells' coordinates) and project them; command-free."""
         got = [m.shape[1] for m in bev_maps]
         if got != self.bev_channels:
             raise ValueError(f"fusion expects BEV maps with channels {self.bev_channels}, got {got}")
@@ -65,8 +78,7 @@ class TextBEVFusion(nn.Module):
         if self.grid is not None:
             coords = bev_coordinates(*self.grid, merged.shape[2:]).to(merged)
             merged = torch.cat([merged, coords.expand(merged.shape[0], -1, -1, -1)], dim=1)
-        bev = self.bev_proj(merged)
-        return self.text_proj(text)[:, :, None, None] * bev
+        return self.bev_proj(merged)
 
 
 FUSIONS = Registry("model.fusion", default="product")

@@ -94,8 +94,13 @@ class MSSG(nn.Module):
         aux = {}
         if self.aux_detection is not None and self.training:
             aux = self.aux_detection(torch.cat(bev_maps, dim=1))
-        bev_maps = [per_command(m, cloud_index) for m in bev_maps]
-        outputs = self.head(self.wsa(self.fusion(bev_maps, text.pooled)))
+        if self.fusion.late:  # the WSA context runs once per cloud, the language multiplies in after it
+            context = self.wsa(self.fusion.project(bev_maps))
+            outputs = self.head(self.fusion.modulate(per_command(context, cloud_index), text.pooled))
+            bev_maps = [per_command(m, cloud_index) for m in bev_maps]
+        else:  # the paper: fusion, then WSA on the language-conditioned map, per command
+            bev_maps = [per_command(m, cloud_index) for m in bev_maps]
+            outputs = self.head(self.wsa(self.fusion(bev_maps, text.pooled)))
         if self.attributes is not None:
             attributes = self.attributes(bev_maps[-1], text.tokens, text.mask)
             outputs["heatmap"] = outputs["heatmap"] + attributes.pop("attr_score").to(outputs["heatmap"].dtype)

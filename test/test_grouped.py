@@ -13,7 +13,17 @@ from models.inputs import GroundingSample, collate, collate_grouped
 from training.checkpoint import build_model
 from training.data.grouped import grouped_epoch_batches, load_group
 
-torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One thread in every test here: with 2 threads, the backward of the tiny image branch below (ResNet width
+    0.125) aborts inside torch 2.13 ("double free or corruption"), on the old layout too; other test modules set
+    the thread count at import, so it is set per test."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
 
 K = np.array([[120.0, 0.0, 80.0], [0.0, 120.0, 48.0], [0.0, 0.0, 1.0]])
 L2C = np.array([[1.0, 0, 0, 0], [0, 0, -1.0, 0], [0, 1.0, 0, 0], [0, 0, 0, 1.0]])  # x right, y forward -> camera
@@ -184,3 +194,20 @@ def test_gbd_grouped_batch_gives_the_per_command_outputs():
     for key in ("logits", "proposals", "valid"):
         torch.testing.assert_close(out_g[key], out_f[key], rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(model.predict(grouped)["boxes"], model.predict(flat)["boxes"])
+
+
+def test_late_fusion_grouped_batch_gives_the_per_command_outputs():
+    """model.fusion.late: WSA before the text product, once per cloud; grouped == per command still."""
+    torch.manual_seed(0)
+    cfg = config(image=True)
+    cfg["model"]["fusion"]["late"] = True
+    model = build_model(cfg).eval()
+    groups = clouds(image=True)
+    grouped, flat = collate_grouped(groups), collate([s for g in groups for s in g])
+    out_g, out_f = model(grouped), model(flat)
+    for key in ("heatmap", "offset", "size"):
+        torch.testing.assert_close(out_g[key], out_f[key], rtol=1e-4, atol=1e-5)
+    model.train()
+    losses = model.loss(model(grouped), grouped)
+    losses["loss"].backward()
+    assert model.fusion.text_proj.weight.grad.abs().sum() > 0 and torch.isfinite(losses["loss"])

@@ -40,8 +40,8 @@ class WindowAttention(nn.Module):
         q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each (nW*B, heads, s*s, d)
         mask = None
         if pad_h or pad_w:
-            valid = torch.zeros(hp, wp, dtype=torch.bool, device=x.device)
-            valid[:h, :w] = True
+            # the real cells (no in-place slice assignment: it exports to ONNX as a broken slice_scatter)
+            valid = (torch.arange(hp, device=x.device) < h)[:, None] & (torch.arange(wp, device=x.device) < w)[None, :]
             valid = valid.view(hp // s, s, wp // s, s).permute(0, 2, 1, 3).reshape(-1, s * s)
             mask = valid.repeat(b, 1)[:, None, None, :]  # keys only; every window has a real cell
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)

@@ -1,0 +1,415 @@
+"""Export a pillars MSSG checkpoint to ONNX / OpenVINO IR: two graphs, a tokenizer and a manifest.
+
+    python -m training.export --checkpoint RUN/model --format onnx --out DIR     # the CLI over export_checkpoint
+
+What runs where (the exported backends, ``models.backends``):
+
+- **Tokenizer** (python, the ``tokenizers`` package; no transformers, no torch): the checkpoint's
+  ``tokenizer.json``, truncated to ``text_encoder.max_length`` as the torch model does.
+- **text graph** (``text.onnx`` / ``text.xml``), once per command: ``input_ids`` (B, T) int64 and
+  ``attention_mask`` (B, T) int64 -> ``text_pooled`` (B, C) (the [CLS] / Bi-GRU vector the fusion reads),
+  ``text_tokens`` (B, T, C) and ``text_mask`` (B, T) bool (what a word-level head reads).
+- **Voxelisation** (numpy, ``models.backends.PillarVoxelizer``): range filter, pillar index, the first
+  ``max_points_per_voxel`` points of each pillar in input order, as ``models.point_encoders.Voxelizer``
+  (``torch.unique`` + a stable rank do not map onto ONNX / OpenVINO operators cleanly). Output: the dense
+  PointPillars layout ``voxels`` (P, Np, F) float32, ``voxel_mask`` (P, Np) float32 and ``voxel_coords``
+  (P, 2) int64 (row, column); P (the pillar count, so the point count) is dynamic.
+- **frame graph** (``frame.onnx`` / ``frame.xml``), once per cloud: ``voxels``, ``voxel_mask``,
+  ``voxel_coords`` and ``text_pooled`` (B, C) -> pillar feature net (offsets to the pillar mean and
+  centre, linear + BN + ReLU, masked max), scatter to the BEV canvas, BEV backbone, fusion, WSA, head:
+  ``heatmap`` (B, 1, H, W) logits, ``offset``, ``z``, ``size``, ``rot`` (the maps of ``MSSG.forward``).
+  B commands share the cloud (the text vector broadcasts over the one BEV map).
+- **Decoding** (torch, ``CenterGridCoder.decode_grounding``), after the graph and shared with the torch
+  backend, so a heatmap prior (``logit_bonus``) applies to every backend alike.
+
+Not exportable (``ExportError``, a ValueError, naming the reason): VoxelNet (spconv sparse 3D convolutions
+have no ONNX / OpenVINO operator; retrain with pillars), GBD and the detector (not single-shot grounders:
+proposals, RoI pooling and NMS), MSSG + Img / attribute grounding (the image branch is not exported yet).
+
+Files of an exported folder: ``manifest.json`` (format, graphs with input/output names, dtypes and shapes,
+the voxelizer and grid, the config it came from, the source weights' hash, tool versions),
+``tokenizer.json``, and the graphs (``*.onnx``, or ``*.xml`` + ``*.bin`` for OpenVINO IR in f32).
+The exporter needs torch, onnx and onnxscript (``.[onnx]``), plus openvino for IR (``.[openvino]``).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Optional
+
+MANIFEST = "manifest.json"
+TOKENIZER = "tokenizer.json"
+EXPORT_VERSION = 1
+FORMATS = ("onnx", "openvino")
+OPSET = 18
+FRAME_INPUTS = ("voxels", "voxel_mask", "voxel_coords", "text_pooled")
+TEXT_INPUTS = ("input_ids", "attention_mask")
+TEXT_OUTPUTS = ("text_pooled", "text_tokens", "text_mask")
+HEAD_OUTPUTS = ("heatmap", "offset", "z", "size", "rot")
+
+
+class ExportError(ValueError):
+    """This checkpoint cannot be exported; the message says why (bad input: exit code 2)."""
+
+
+def exportable(config: dict) -> None:
+    """Raise :class:`ExportError` naming the reason when ``config`` (a checkpoint's) is not an exportable MSSG."""
+    model = config.get("model") if isinstance(config, dict) else None
+    if not isinstance(model, dict):
+        raise ExportError("the checkpoint config has no 'model' section")
+    kind = model.get("type", "mssg")
+    if kind == "gbd":
+        raise ExportError("GBD checkpoints are not exported: GBD is detect-then-match (a CenterPoint detector's "
+                          "proposals, NMS and RoI pooling, then text matching), only single-shot MSSG pillars "
+                          "checkpoints are; run GBD with backend torch")
+    if kind != "mssg":
+        raise ExportError(f"model.type {kind!r} is not exported: only MSSG (pillars) checkpoints are")
+    encoder = (model.get("point_encoder") or {}).get("type")
+    if encoder == "voxelnet":
+        raise ExportError("VoxelNet checkpoints are not exported: their point encoder is spconv sparse 3D "
+                          "convolution, which has no ONNX / OpenVINO operator (and spconv has no ONNX export); "
+                          "use a pillars config (e.g. mssg_lite_talk2car.yaml) or backend torch")
+    if encoder != "pillars":
+        raise ExportError(f"model.point_encoder.type {encoder!r} is not exported: only pillars")
+    if model.get("image_encoder") is not None or model.get("attributes") is not None:
+        raise ExportError("MSSG + Img (model.image_encoder / model.attributes) is not exported yet: the image "
+                          "branch and its pseudo-cube lifting run only with backend torch")
+    if model.get("aux_detection") is not None:
+        pass  # train-only head, never run by predict: exported without it
+    text = (model.get("text_encoder") or {}).get("type")
+    if text not in ("bert", "gru"):
+        raise ExportError(f"model.text_encoder.type {text!r} is not exported (bert or gru)")
+
+
+def weights_hash(model_dir) -> str:
+    """sha256 of a checkpoint's weights and config (the export cache key)."""
+    from models.checkpoint import CONFIG_FILE, WEIGHTS_FILE
+
+    digest = hashlib.sha256(f"export-v{EXPORT_VERSION}".encode())
+    for name in (WEIGHTS_FILE, CONFIG_FILE):
+        with open(Path(model_dir) / name, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                digest.update(chunk)
+    return digest.hexdigest()
+
+
+def is_exported(folder) -> bool:
+    return (Path(folder) / MANIFEST).is_file()
+
+
+def read_manifest(folder) -> dict:
+    path = Path(folder) / MANIFEST
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: {folder} is not an exported model folder")
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path} is not valid JSON: {e}") from e
+    if manifest.get("export_version") != EXPORT_VERSION or manifest.get("format") not in FORMATS:
+        raise ValueError(f"{path}: export_version {manifest.get('export_version')} / format "
+                         f"{manifest.get('format')!r} is not one this code reads (version {EXPORT_VERSION}, "
+                         f"formats {list(FORMATS)}); export the checkpoint again")
+    return manifest
+
+
+# --------------------------------------------------------------------------------------------- graphs
+
+
+def _graph_modules():
+    """The torch wrappers that become the graphs (defined lazily: importing this module needs no torch)."""
+    import torch
+    from torch import nn
+
+    class TextGraph(nn.Module):
+        """(input_ids, attention_mask) -> (pooled, tokens, mask): the text encoder's ``encode`` on ids."""
+
+        def __init__(self, encoder):
+            super().__init__()
+            self.encoder = encoder
+            self.kind = "bert" if hasattr(encoder, "bert") else "gru"
+
+        def forward(self, input_ids, attention_mask):
+            if self.kind == "bert":
+                hidden = self.encoder.bert(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state
+                return hidden[:, 0], hidden, attention_mask.bool()
+            # one command per call, unpadded (the backend tokenizes one at a time): the packed GRU of the
+            # torch encoder is then the plain GRU
+            outputs, h_n = self.encoder.gru(self.encoder.embedding(input_ids))
+            return torch.cat([h_n[-2], h_n[-1]], dim=1), outputs, attention_mask.bool()
+
+    class FrameGraph(nn.Module):
+        """Dense pillars + text vector -> head maps of MSSG (one cloud, B commands)."""
+
+        def __init__(self, model):
+            super().__init__()
+            encoder = model.point_encoder
+            voxelizer = encoder.voxelizer
+            self.pfn = encoder.pfn
+            self.bev_backbone, self.fusion, self.wsa, self.head = (model.bev_backbone, model.fusion, model.wsa,
+                                                                   model.head)
+            self.ny, self.nx = encoder.bev_shape
+            self.register_buffer("range_min", voxelizer.range_min.clone(), persistent=False)
+            self.register_buffer("voxel", voxelizer.voxel.clone(), persistent=False)
+
+        def forward(self, voxels, voxel_mask, voxel_coords, text_pooled):
+            # voxels (P, Np, F), voxel_mask (P, Np), voxel_coords (P, 2) (row, col; row ny = the padding pillar)
+            xyz = voxels[:, :, :3]
+            mask = voxel_mask.unsqueeze(2)
+            mean = (xyz * mask).sum(1) / mask.sum(1).clamp(min=1.0)
+            col_row = voxel_coords.flip(1).to(voxels.dtype)
+            centre = torch.cat([(col_row + 0.5) * self.voxel[:2] + self.range_min[:2],
+                                col_row[:, :1] * 0.0 + (0.5 * self.voxel[2:] + self.range_min[2:])], dim=1)
+            x = torch.cat([voxels, xyz - mean.unsqueeze(1), xyz - centre.unsqueeze(1)], dim=2)
+            points_per_voxel = x.shape[1]
+            pooled = x
+            for i, layer in enumerate(self.pfn):
+                y = layer["linear"](x)
+                channels = y.shape[2]
+                y = torch.relu(layer["norm"](y.reshape(-1, channels)).reshape(-1, points_per_voxel, channels))
+                # ReLU >= 0 and every real pillar has a point: zeroing the padding keeps the max of the real ones
+                pooled = (y * mask).amax(dim=1)
+                if i < len(self.pfn) - 1:
+                    x = torch.cat([y, pooled.unsqueeze(1).expand(-1, points_per_voxel, -1)], dim=2)
+            flat = voxel_coords[:, 0] * self.nx + voxel_coords[:, 1]  # padding pillars land on the extra row
+            canvas = pooled.new_zeros(self.ny * self.nx + self.nx, pooled.shape[1])
+            canvas = canvas.index_put((flat,), pooled)
+            bev = canvas[: self.ny * self.nx].reshape(1, self.ny, self.nx, -1).permute(0, 3, 1, 2)
+            bev = self.bev_backbone(bev)
+            if getattr(self.fusion, "late", False):  # WSA on the command-free map, the text product after it
+                maps = self.head(self.fusion.modulate(self.wsa(self.fusion.project([bev])), text_pooled))
+            else:
+                maps = self.head(self.wsa(self.fusion([bev], text_pooled)))
+            return tuple(maps[name] for name in HEAD_OUTPUTS)
+
+    return TextGraph, FrameGraph
+
+
+def _example_inputs(model):
+    """Example inputs for tracing: a small random cloud through the numpy voxelizer, one short command."""
+    import numpy as np
+    import torch
+
+    from models.backends import PillarVoxelizer
+
+    voxelizer = PillarVoxelizer.from_torch(model.point_encoder.voxelizer)
+    rng = np.random.default_rng(0)
+    lo, hi = np.asarray(voxelizer.point_cloud_range[:3]), np.asarray(voxelizer.point_cloud_range[3:])
+    n = 4096
+    points = np.concatenate([rng.uniform(lo, hi, (n, 3)), rng.uniform(0, 255, (n, 1)), rng.integers(0, 32, (n, 1))],
+                            axis=1).astype(np.float32)
+    points = np.concatenate([points, points[: n // 2] + 0.01], axis=0)  # several points per pillar
+    voxels, mask, coords = voxelizer(points)
+    tokens = model.tokenizer(["the car in front of us"], return_tensors="pt")
+    return ({k: torch.from_numpy(v) for k, v in (("voxels", voxels), ("voxel_mask", mask), ("voxel_coords", coords))},
+            {"input_ids": tokens["input_ids"], "attention_mask": tokens["attention_mask"]})
+
+
+def _onnx_export(module, args: tuple, names_in, names_out, dynamic: dict, path: Path) -> None:
+    """torch.export (non-strict; a shape it had to fix fails here, instead of a silently static graph) -> ONNX."""
+    import logging
+    import warnings
+
+    import onnx
+    import torch
+
+    module.eval()
+    for name in ("torch.onnx", "torch.export", "torch._dynamo", "onnxscript"):
+        logging.getLogger(name).setLevel(logging.ERROR)  # (the exporter's notes, e.g. torchvision ops it skips)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        program = torch.export.export(module, args, dynamic_shapes=dynamic, strict=False)
+        # hypot (the fusion's bev_coords range) has no ONNX translation; the value is a constant of the grid
+        table = torch.export.default_decompositions()
+        table[torch.ops.aten.hypot.default] = lambda a, b: torch.sqrt(a * a + b * b)
+        program = program.run_decompositions(table)
+        onnx_program = torch.onnx.export(program, args, dynamo=True, input_names=list(names_in),
+                                         output_names=list(names_out), opset_version=OPSET, external_data=False,
+                                         optimize=True, verbose=False)
+    onnx_program.save(str(path), external_data=False)
+    graph = onnx.load(str(path)).graph
+    for graph_input in graph.input:
+        for axis in dynamic.get(graph_input.name, {}):
+            if not graph_input.type.tensor_type.shape.dim[axis].dim_param:
+                raise RuntimeError(f"{path.name}: input {graph_input.name} axis {axis} came out static")
+
+
+def _spec(shape, dtype) -> dict:
+    return {"shape": list(shape), "dtype": dtype}
+
+
+def export_model(model, config: dict, out_dir, fmt: str = "onnx", source: Optional[dict] = None) -> Path:
+    """Write the exported folder of an in-memory MSSG ``model`` (eval mode, built from ``config``) to ``out_dir``
+    (created; must not exist or be empty). Returns ``out_dir``."""
+    import torch
+    from torch.export import Dim
+
+    if fmt not in FORMATS:
+        raise ExportError(f"format must be one of {list(FORMATS)}, got {fmt!r}")
+    exportable(config)
+    out_dir = Path(out_dir)
+    if out_dir.exists() and any(out_dir.iterdir()):
+        raise FileExistsError(f"{out_dir} exists and is not empty")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model = model.eval()
+    TextGraph, FrameGraph = _graph_modules()
+    text_graph, frame_graph = TextGraph(model.text_encoder), FrameGraph(model)
+    frame_inputs, text_inputs = _example_inputs(model)
+    with torch.no_grad():  # two commands on the cloud, so the command axis is not taken for a broadcast 1
+        pooled = text_graph(**text_inputs)[0].repeat(2, 1).contiguous()
+    onnx_dir = out_dir if fmt == "onnx" else Path(tempfile.mkdtemp(prefix="onnx-", dir=out_dir))
+    # the text graph runs once per command (B = 1, unpadded); T up to BERT's position table
+    positions = getattr(getattr(getattr(model.text_encoder, "bert", None), "config", None), "max_position_embeddings",
+                        4096)
+    commands, tokens, pillars = Dim("commands", min=1, max=1024), Dim("tokens", min=2, max=int(positions)), \
+        Dim("pillars", min=1, max=1 << 22)
+    _onnx_export(text_graph, (text_inputs["input_ids"], text_inputs["attention_mask"]), TEXT_INPUTS, TEXT_OUTPUTS,
+                 {"input_ids": {1: tokens}, "attention_mask": {1: tokens}}, onnx_dir / "text.onnx")
+    _onnx_export(frame_graph, (frame_inputs["voxels"], frame_inputs["voxel_mask"], frame_inputs["voxel_coords"],
+                               pooled), FRAME_INPUTS, HEAD_OUTPUTS,
+                 {"voxels": {0: pillars}, "voxel_mask": {0: pillars}, "voxel_coords": {0: pillars},
+                  "text_pooled": {0: commands}}, onnx_dir / "frame.onnx")
+    versions = {"torch": torch.__version__}
+    import onnx
+
+    versions["onnx"] = onnx.__version__
+    if fmt == "openvino":
+        versions["openvino"] = _onnx_to_ir(onnx_dir, out_dir)
+        shutil.rmtree(onnx_dir)
+    suffix = "onnx" if fmt == "onnx" else "xml"
+    voxelizer = model.point_encoder.voxelizer
+    tokenizer_file = _save_tokenizer(model.tokenizer, out_dir)
+    ny, nx = model.point_encoder.bev_shape
+    with torch.no_grad():
+        head = frame_graph(*frame_inputs.values(), pooled)
+    text_channels, point_features = int(pooled.shape[1]), int(frame_inputs["voxels"].shape[2])
+    manifest = {
+        "export_version": EXPORT_VERSION,
+        "format": fmt,
+        "graphs": {
+            "text": {"file": f"text.{suffix}", "run": "once per command",
+                     "inputs": {"input_ids": _spec([1, "tokens"], "int64"),
+                                "attention_mask": _spec([1, "tokens"], "int64")},
+                     "outputs": {"text_pooled": _spec([1, text_channels], "float32"),
+                                 "text_tokens": _spec([1, "tokens", text_channels], "float32"),
+                                 "text_mask": _spec([1, "tokens"], "bool")}},
+            "frame": {"file": f"frame.{suffix}", "run": "once per cloud",
+                      "inputs": {"voxels": _spec(["pillars", voxelizer.max_points_per_voxel, point_features],
+                                                 "float32"),
+                                 "voxel_mask": _spec(["pillars", voxelizer.max_points_per_voxel], "float32"),
+                                 "voxel_coords": _spec(["pillars", 2], "int64"),
+                                 "text_pooled": _spec(["commands", text_channels], "float32")},
+                      "outputs": {name: _spec(["commands", *map(int, t.shape[1:])], "float32")
+                                  for name, t in zip(HEAD_OUTPUTS, head)}},
+        },
+        "voxelizer": {"point_cloud_range": voxelizer.point_cloud_range, "voxel_size": voxelizer.voxel_size,
+                      "max_points_per_voxel": voxelizer.max_points_per_voxel,
+                      "point_channels": voxelizer.point_channels, "intensity_scale": voxelizer.intensity_scale,
+                      "grid_size": voxelizer.grid_size},
+        "grid": {"origin": list(model.coder.origin), "cell_size": list(model.coder.cell_size),
+                 "shape": [int(s) for s in head[0].shape[2:]], "pillar_shape": [ny, nx]},
+        "text_encoder": {"type": (config["model"]["text_encoder"]).get("type"),
+                         "max_length": int(model.text_encoder.max_length), "tokenizer": tokenizer_file},
+        "opset": OPSET,
+        "versions": versions,
+        "source": source or {},
+        "config": config,
+    }
+    (out_dir / MANIFEST).write_text(json.dumps(manifest, indent=2), encoding="utf-8")
+    return out_dir
+
+
+def _onnx_to_ir(onnx_dir: Path, out_dir: Path) -> str:
+    """text.onnx / frame.onnx -> text.xml/.bin / frame.xml/.bin (f32 weights); returns the OpenVINO version."""
+    try:
+        import openvino as ov
+    except ImportError as e:
+        raise ExportError("--format openvino needs the openvino package: pip install '.[openvino]'") from e
+    for name in ("text", "frame"):
+        # f32 weights (save_model would compress them to f16 by default)
+        ov.save_model(ov.convert_model(str(onnx_dir / f"{name}.onnx")), str(out_dir / f"{name}.xml"),
+                      compress_to_fp16=False)
+    return ov.get_version()
+
+
+def convert_to_openvino(onnx_folder, out_dir) -> Path:
+    """An ONNX export folder -> the same export as OpenVINO IR (no torch needed: the graphs are converted)."""
+    manifest = read_manifest(onnx_folder)
+    if manifest["format"] != "onnx":
+        raise ExportError(f"{onnx_folder} is a {manifest['format']} export, not onnx")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=False)
+    manifest["versions"]["openvino"] = _onnx_to_ir(Path(onnx_folder), out_dir)
+    manifest["format"] = "openvino"
+    for graph in manifest["graphs"].values():
+        graph["file"] = Path(graph["file"]).with_suffix(".xml").name
+    tokenizer = manifest["text_encoder"]["tokenizer"]
+    shutil.copy(Path(onnx_folder) / tokenizer, out_dir / tokenizer)
+    (out_dir / MANIFEST).write_text(json.dumps(manifest, indent=2), encoding="utf-8")
+    return out_dir
+
+
+def _save_tokenizer(tokenizer, out_dir: Path) -> str:
+    backend = getattr(tokenizer, "backend_tokenizer", None) or getattr(tokenizer, "_tokenizer", None)
+    if backend is None:
+        raise ExportError(f"the checkpoint's tokenizer ({type(tokenizer).__name__}) is not a fast tokenizer: no "
+                          "tokenizer.json to export")
+    backend.save(str(out_dir / TOKENIZER))
+    return TOKENIZER
+
+
+def export_checkpoint(model_dir, fmt: str, out_dir) -> Path:
+    """A checkpoint directory -> an exported folder at ``out_dir``. ExportError (a ValueError) names why a
+    checkpoint cannot be exported; a missing or corrupt checkpoint raises as ``load_model`` does."""
+    from models.checkpoint import checkpoint_dir, load_config_of, load_model
+
+    model_dir = checkpoint_dir(model_dir)
+    config = load_config_of(model_dir)
+    exportable(config)
+    if fmt not in FORMATS:
+        raise ExportError(f"format must be one of {list(FORMATS)}, got {fmt!r}")
+    out_dir = Path(out_dir)
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
+        raise FileExistsError(f"{out_dir} exists and is not an empty folder")
+    model = load_model(model_dir)
+    source = {"checkpoint": str(Path(model_dir).resolve()), "weights_sha256": weights_hash(model_dir)}
+    # written beside the target and renamed: an interrupted export never leaves a half folder behind
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}-", dir=out_dir.parent))
+    try:
+        export_model(model, config, tmp, fmt, source)
+        if out_dir.exists():
+            out_dir.rmdir()  # empty (checked above)
+        os.rename(tmp, out_dir)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return out_dir
+
+
+def cache_folder(model_dir, fmt: str) -> Path:
+    """Where the node keeps the export of a checkpoint: ``MODEL.export-<fmt>/<hash of weights + config>``."""
+    model_dir = Path(model_dir).resolve()
+    return model_dir.parent / f"{model_dir.name}.export-{fmt}" / weights_hash(model_dir)[:16]
+
+
+def cached_export(model_dir, fmt: str, log=None) -> Path:
+    """The export of ``model_dir`` in :func:`cache_folder`, written first when absent (atomically: into a temp
+    folder beside it, then renamed, so concurrent starts and interrupted exports never leave half a folder)."""
+    folder = cache_folder(model_dir, fmt)
+    if is_exported(folder):
+        return folder
+    from models.checkpoint import load_config_of
+
+    exportable(load_config_of(model_dir))
+    if log is not None:
+        log(f"exporting {model_dir} to {fmt} in {folder} (once per checkpoint)")
+    try:
+        export_checkpoint(model_dir, fmt, folder)
+    except (FileExistsError, OSError):
+        if not is_exported(folder):  # not a concurrent start that exported it first: a real failure
+            raise
+    return folder

@@ -248,7 +248,14 @@ class GrounderCore:
 
     def __init__(self, model, config: dict, params: GrounderParams | None = None, device: str = "cpu",
                  logger=None):
+        from models.backends import as_backend
+
+        # one backend object grounds (models.backends: torch, onnxruntime, openvino): head maps from it, decoded by
+        # the one shared CenterGridCoder.decode_grounding; a torch MSSG given here is wrapped in TorchBackend
+        self.backend = as_backend(model, config, device)
         self.model = model
+        self.model_coder = self.backend.coder
+        self._text_cache: dict = {}  # command -> the backend's TextFeatures (computed when the command arrives)
         self.config = config
         self.params = params or GrounderParams()
         self.device = device
@@ -256,7 +263,7 @@ class GrounderCore:
         data_cfg = config.get("data", {}) if isinstance(config, dict) else {}
         self.front_camera_filter = bool(data_cfg.get("front_camera_filter", True))
         # an image branch (MSSG + Img) reads images; data.load_image says the same for other image models
-        self.uses_image = getattr(model, "image_branch", None) is not None or bool(data_cfg.get("load_image", False))
+        self.uses_image = self.backend.uses_image or bool(data_cfg.get("load_image", False))
         self.n_sweeps = int(data_cfg.get("n_sweeps", 0))
         self.drops = DropCounter()
         self._lock = threading.Lock()
@@ -274,20 +281,23 @@ class GrounderCore:
     # ------------------------------------------------------------------ construction
 
     @classmethod
-    def from_checkpoint(cls, model_path, device: str = "cpu", params: GrounderParams | None = None, logger=None):
-        """Load ``model_path`` (config.json + model.safetensors); CheckpointError names what is wrong."""
-        from models.checkpoint import load_config_of, load_model
+    def from_checkpoint(cls, model_path, device: str = "cpu", params: GrounderParams | None = None, logger=None,
+                        backend: str = "torch", num_threads: int = 0):
+        """Load ``model_path`` (a checkpoint: config.json + model.safetensors; for the exported backends also an
+        exported folder) on ``backend`` (models.backends: torch | onnxruntime | openvino; a checkpoint is exported
+        once into a cache folder beside it); CheckpointError names what is wrong."""
+        from models.backends import load_backend
 
         if not model_path:
             raise CheckpointError("parameter model_path is empty: pass a checkpoint directory "
                                   "(config.json + model.safetensors), e.g. -p model_path:=runs/mssg/model")
         path = Path(model_path).expanduser()
+        log = logger or logging.getLogger("lidar_grounding_ros")
         try:
-            config = load_config_of(path)
-            model = load_model(path, device=device)
+            runner = load_backend(path, backend, device=device, threads=num_threads, log=log.info)
         except Exception as e:  # noqa: BLE001 - any failure to load is reported the same way
-            raise CheckpointError(f"cannot load the checkpoint {path}: {e}") from e
-        return cls(model, config, params, device=device, logger=logger)
+            raise CheckpointError(f"cannot load the checkpoint {path} on backend {backend}: {e}") from e
+        return cls(getattr(runner, "model", None) or runner, runner.config, params, device=device, logger=logger)
 
     def update_params(self, **changes) -> GrounderParams:
         """Apply run-time parameter changes (GrounderParams field -> new value) all at once.
@@ -323,10 +333,25 @@ class GrounderCore:
                             "cam_intrinsic": np.array([[1266.0, 0, 800], [0, 1266.0, 450], [0, 0, 1]]),
                             "lidar2cam": np.array([[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]])}
         start = time.perf_counter()
-        self.model.predict(collate([GroundingSample(command_token="warm-up", command="the car in front",
-                                                    points=points.astype(np.float32), **image_inputs)],
-                                   device=self.device))
+        batch = collate([GroundingSample(command_token="warm-up", command="the car in front",
+                                         points=points.astype(np.float32), **image_inputs)], device=self.device)
+        self.model_coder.decode_grounding(self.backend.head_maps(batch, self.backend.encode_text(batch["commands"])))
         return 1e3 * (time.perf_counter() - start)
+
+    def text_features(self, command: str):
+        """The backend's text features of ``command``: computed once (when the command arrives) and reused for
+        every cloud until it changes; the last few commands stay cached (a cloud carries the command active
+        when it arrived, which may be the previous one)."""
+        with self._lock:
+            cached = self._text_cache.get(command)
+        if cached is not None:
+            return cached
+        text = self.backend.encode_text([command])
+        with self._lock:
+            self._text_cache[command] = text
+            while len(self._text_cache) > 4:
+                self._text_cache.pop(next(iter(self._text_cache)))
+        return text
 
     # ------------------------------------------------------------------ logging helpers
 
@@ -389,6 +414,10 @@ class GrounderCore:
             self.log.info("empty command: grounding stopped" + ("" if had else " (none was active)"))
             return Grounding(stamp, frame, "", reason="cleared")
         self._check_length(text)
+        try:
+            self.text_features(text)  # the text encoder runs here, once per command, not once per cloud
+        except Exception as e:  # noqa: BLE001 - reported; ground() tries again and counts a model error
+            self.log.error(f"text encoder failed on the command: {type(e).__name__}: {e}")
         with self._lock:
             self._command = text
         self.log.info(f"command: {self.short(text)!r}")
@@ -396,8 +425,8 @@ class GrounderCore:
 
     def _check_length(self, text: str) -> None:
         """Warn when the tokenizer will truncate (the model reads the text as offline, truncated alike)."""
-        tokenizer = getattr(self.model, "tokenizer", None)
-        max_length = getattr(getattr(self.model, "text_encoder", None), "max_length", None)
+        tokenizer = getattr(self.backend, "tokenizer", None)
+        max_length = getattr(self.backend, "max_length", None)
         if tokenizer is None or max_length is None:
             return
         kept = self.tokenizer_prefix(text)
@@ -407,8 +436,8 @@ class GrounderCore:
 
     def tokenizer_prefix(self, text: str) -> str:
         """The part of ``text`` the model's tokenizer keeps after truncation to ``max_length`` tokens."""
-        tokenizer = self.model.tokenizer
-        max_length = self.model.text_encoder.max_length
+        tokenizer = self.backend.tokenizer
+        max_length = self.backend.max_length
         try:
             encoded = tokenizer(text, truncation=True, max_length=max_length, return_offsets_mapping=True)
         except (NotImplementedError, TypeError, ValueError):  # slow tokenizers have no offsets
@@ -418,7 +447,7 @@ class GrounderCore:
 
     def display_command(self, text: str, limit: int = 80) -> str:
         """What the model reads of ``text`` (tokenizer truncation), shortened for a label or a log line."""
-        if getattr(self.model, "tokenizer", None) is not None and hasattr(self.model, "text_encoder"):
+        if getattr(self.backend, "tokenizer", None) is not None:
             text = self.tokenizer_prefix(text)
         return self.short(text, limit)
 
@@ -568,7 +597,8 @@ class GrounderCore:
         prepared = time.perf_counter()
         sample = GroundingSample(command_token=f"ros:{stamp_ns}", command=command, points=points,
                                  timestamp=stamp_ns // 1000, **image_inputs)
-        out = self.model.predict(collate([sample], device=self.device))
+        batch = collate([sample], device=self.device)
+        out = self.model_coder.decode_grounding(self.backend.head_maps(batch, self.text_features(command)))
         box = out["boxes"][0].detach().cpu().numpy().astype(np.float64)
         score = float(out["scores"][0])
         done = time.perf_counter()

@@ -69,8 +69,11 @@ class ParameterSpec(NamedTuple):
 # run-time checks and the docstring all come from this table. Run-time ones are GrounderParams fields,
 # validated by GrounderParams at start-up and on every set alike.
 PARAMETERS: dict[str, ParameterSpec] = {
-    "model_path": ParameterSpec("", True, "checkpoint directory (config.json + model.safetensors)"),
+    "model_path": ParameterSpec("", True, "checkpoint directory (config.json + model.safetensors); with backend "
+                                          "onnxruntime / openvino also an exported folder (python -m training.export)"),
     "device": ParameterSpec("cpu", True, "torch device of the model (cpu, cuda, cuda:1, ...)"),
+    "backend": ParameterSpec("torch", True, "inference engine: torch | onnxruntime | openvino (CPU; a checkpoint is "
+                                            "exported once into MODEL.export-<format>/ beside it)"),
     "min_score": ParameterSpec(0.0, False, "a box scoring below it is withdrawn: DELETE instead of the box"),
     "image_sync_tolerance": ParameterSpec(0.05, False, "s: the Image nearest in time to a cloud is used when at "
                                                        "most this far from it (image-branch checkpoints)"),
@@ -81,7 +84,7 @@ PARAMETERS: dict[str, ParameterSpec] = {
     "max_points": ParameterSpec(300_000, False, "a cloud with more points (after filtering) is subsampled evenly"),
     "fields": ParameterSpec(list(DEFAULT_FIELDS), True, "PointCloud2 fields read, in the model's channel order "
                                                         "(missing ones are zeros)"),
-    "num_threads": ParameterSpec(0, True, "torch CPU threads (0: torch's default)"),
+    "num_threads": ParameterSpec(0, True, "CPU threads of the backend (0: its default)"),
     "drop_report_period": ParameterSpec(10.0, False, "s between the log lines counting dropped messages"),
 }
 READ_ONLY_REASON = "{name} is read-only: it is read once at start-up; restart the node to change it"
@@ -125,9 +128,10 @@ class GrounderNode(Node):
                                 max_points=value("max_points").value, fields=list(value("fields").value),
                                 drop_report_period=value("drop_report_period").value)
         self.core = GrounderCore.from_checkpoint(value("model_path").value, value("device").value, params,
-                                                 logger=self.get_logger())
+                                                 logger=self.get_logger(), backend=value("backend").value,
+                                                 num_threads=threads)
         self.get_logger().info(
-            f"model {value('model_path').value} on {value('device').value}; front-camera filter "
+            f"model {value('model_path').value} on {self.core.backend.describe()}; front-camera filter "
             f"{'on' if self.core.front_camera_filter else 'off'}; fields {list(params.fields)}; "
             f"min_score {params.min_score}")
         self.get_logger().info(f"warm-up prediction: {self.core.warm_up():.0f} ms")

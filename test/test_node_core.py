@@ -378,14 +378,14 @@ def test_invalid_and_long_commands(model, real_frame, caplog):
 def test_a_box_is_not_published_after_the_command_was_cleared(model, real_frame):
     core = make_core(model)
     core.set_command("the car")
-    predict = model.predict
+    head_maps = core.backend.head_maps
 
-    def predict_then_clear(batch):
-        out = predict(batch)
+    def head_maps_then_clear(batch, text):
+        out = head_maps(batch, text)
         core.set_command("")  # arrives while the model runs
         return out
 
-    core.model = type("Wrapped", (), {"predict": staticmethod(predict_then_clear)})()
+    core.backend.head_maps = head_maps_then_clear
     assert core.ground(cloud(real_frame["points"][:3000])) is None
     assert core.drops.total["command_cleared"] == 1
 

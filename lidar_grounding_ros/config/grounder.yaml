@@ -13,11 +13,15 @@
 # double needs its decimal point (1.0, not 1).
 /**:
   ros__parameters:
-    # (read-only) checkpoint directory (config.json + model.safetensors); empty: the node refuses to
+    # (read-only) checkpoint directory (config.json + model.safetensors); with backend onnxruntime /
+    # openvino also an exported folder (python -m training.export); empty: the node refuses to
     # start, so set it here or with -p model_path:=...
     model_path: ""
     # (read-only) torch device of the model (cpu, cuda, cuda:1, ...)
     device: "cpu"
+    # (read-only) inference engine: torch | onnxruntime | openvino (CPU; a checkpoint is exported
+    # once into MODEL.export-<format>/ beside it)
+    backend: "torch"
     # (run-time) a box scoring below it is withdrawn: DELETE instead of the box
     min_score: 0.0
     # (run-time) s: the Image nearest in time to a cloud is used when at most this far from it
@@ -32,7 +36,7 @@
     # (read-only) PointCloud2 fields read, in the model's channel order (missing ones are zeros).
     # Quoted: rcl reads a bare y as a boolean.
     fields: ["x", "y", "z", "intensity", "ring"]
-    # (read-only) torch CPU threads (0: torch's default)
+    # (read-only) CPU threads of the backend (0: its default)
     num_threads: 0
     # (run-time) s between the log lines counting dropped messages
     drop_report_period: 10.0

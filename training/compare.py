@@ -92,8 +92,9 @@ def read_run(run: Path, eval_name: str | None = None) -> dict:
 def benchmark_ms(bench: dict | None, row: dict) -> float | None:
     if not bench:
         return None
-    for entry in bench.get("rows", []):
-        if entry.get("name") in (row["config_name"], Path(row["run"]).name):
+    for entry in bench.get("rows", []):  # torch eager rows (a --backends run also has onnxruntime / openvino ones)
+        names = (row["config_name"], Path(row["run"]).name)
+        if entry.get("backend", "torch") == "torch" and entry.get("name") in names:
             return float(entry["ms_median"])
     return None
 

@@ -4,7 +4,7 @@
 
 Steps (each skipped when its output already exists, so a rerun resumes):
 1. `python -m training.sim --out OUT/sim` (the embedded nuScenes-format dataroot),
-2. `python -m training.train --config mssg_sim.yaml --out OUT/mssg --set train.steps=N`: the same wall time on
+2. `python -m training.train --config mssg_late_sim.yaml --out OUT/mssg --set train.steps=N`: the same wall time on
    every machine. A short calibration run measures this machine's steps/s, and N fills what is left of
    `--budget-minutes` after simulating and before evaluating; N is printed, and `--max-steps N` reproduces the
    run exactly (no calibration) on any machine,
@@ -128,7 +128,8 @@ def _main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m training.quickstart", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("runs/quickstart"), help="output folder")
-    p.add_argument("--config", default="mssg_sim.yaml", help="training config")
+    p.add_argument("--config", default="mssg_late_sim.yaml",
+                   help="training config (mssg_late_sim: the most accurate per CPU-second; mssg_sim: the paper's order)")
     p.add_argument("--seed", type=int, default=0, help="simulator seed")
     p.add_argument("--set", dest="overrides", action="append", default=[], help="training config overrides")
     p.add_argument("--budget-minutes", type=float, default=DEFAULT_BUDGET_MINUTES,

@@ -58,6 +58,11 @@ setup(
             "ros-jazzy-common-interfaces",
             "ros-jazzy-rmw-fastrtps-cpp",
         ],
+        # exported backends (models/export.py, models/backends.py; pinned: the tested set): the node's
+        # backend:=onnxruntime / openvino, python -m training.export; onnx + onnxscript are the exporter's
+        # (torch.onnx.export), needed where a checkpoint is exported, not to run an exported folder
+        "onnx": ["onnxruntime==1.32.0", "onnx==1.23.2", "onnxscript==0.7.2"],
+        "openvino": ["openvino==2026.5.0", "onnx==1.23.2", "onnxscript==0.7.2"],
         "test": ["pytest>=7", "hypothesis>=6", "colcon-common-extensions"],
     },
     entry_points={

@@ -18,7 +18,7 @@ if ! "$VENV/bin/python" -c "import torch" >/dev/null 2>&1; then
 else
   echo "[setup] keeping the torch already in $VENV: $("$VENV/bin/python" -c 'import torch; print(torch.__version__)')"
 fi
-echo "[setup] installing pinned requirements (the runtime and the [train], [ros], [test] extras)"
+echo "[setup] installing pinned requirements (the runtime and the [train], [ros], [onnx], [openvino], [test] extras)"
 "${PIP[@]}" install -r "$ROOT/requirements.txt"
 echo "[setup] installing lidar_grounding_ros (editable)"
 "${PIP[@]}" install --no-deps --no-build-isolation -e "$ROOT"

@@ -1,8 +1,21 @@
-"""Inference latency on a real nuScenes sweep, one row per config, printed as a table and saved as JSON.
+"""Inference latency on a real nuScenes sweep, one row per (config, backend), printed as a table and saved as JSON.
 
     python -m training.benchmark --json bench.json
     python -m training.benchmark --configs mssg_lite_talk2car.yaml mssg_talk2car.yaml --runs 30 --json bench.json
     python -m training.benchmark --configs mssg_sim.yaml gbd_gru_sim.yaml --json bench.json   # + ratios.mssg_over_gbd
+    python -m training.benchmark --configs mssg_lite_talk2car.yaml mssg_sim.yaml \
+        --backends torch onnxruntime openvino --json bench.json
+
+Backends (``--backends``, models.backends): ``torch`` eager, and ``onnxruntime`` / ``openvino`` on the config's
+export (models.export, written once per config into a temporary folder by its own subprocess, so a row's peak RSS
+is the exported runtime's, not the exporter's). A config a backend cannot run (VoxelNet, GBD, the image branch)
+gets no row for it and a note under ``skipped``. Each row has ``backend``, ``gflop`` (the per-cloud model work
+with the command's text features cached, counted with torch's FlopCounterMode on the real frame, model only;
+``gflop_text`` the text encoder's, once per command), ``text_ms`` (the text encoder, once per command) and
+``ms_median_text_per_cloud`` (the text encoder run again for every cloud, as before the text cache). The JSON's
+``machine.matmul_gflops`` is a 2048x2048 fp32 matmul on the same threads, measured in the same run before the
+rows (``machine.matmul_gflops_after``: after them), so ``pct_of_matmul`` = gflop / s / matmul_gflops compares
+rows across machines and load.
 
 Each row runs in its own subprocess (so peak RSS is that model's, not the sum), with 2 threads, on the
 34,688-point LIDAR_TOP sweep in ../shared/data/nuscenes_samples (override with LIDAR_GROUNDING_SAMPLES).
@@ -64,66 +77,181 @@ def load_real_image(frame: dict) -> dict:
     return {"image": rgb, "cam_intrinsic": frame["intrinsic"], "lidar2cam": frame["lidar2cam"]}
 
 
-def time_one(config_name: str, checkpoint: str | None, runs: int, warmup: int, threads: int) -> dict:
-    """Body of one row (runs inside its own subprocess)."""
-    import torch
-
+def _model_and_config(config_name: str, checkpoint: str | None):
     from models.checkpoint import load_model
     from training.checkpoint import build_model
     from training.config import load_config
+
+    if checkpoint:
+        return load_model(checkpoint), json.loads((Path(checkpoint) / "config.json").read_text())
+    config = load_config(config_name)
+    return build_model(config).eval(), config
+
+
+def row_name(config_name: str, checkpoint: str | None) -> str:
+    return Path(config_name).stem if not checkpoint else Path(checkpoint).parent.name
+
+
+def _frame_points(frame: dict, config: dict) -> np.ndarray:
     from models.inputs import front_camera_mask
+
+    points = frame["points"]
+    if bool(config.get("data", {}).get("front_camera_filter", True)):
+        points = points[front_camera_mask(points, frame["lidar2cam"], frame["intrinsic"],
+                                          (frame["width"], frame["height"]))]
+    return points
+
+
+def count_gflop(model, config: dict, frame: dict, image_inputs: dict) -> dict:
+    """Per-cloud model work (text features cached) and the text encoder's, in GFLOP (FlopCounterMode, model only)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from models.inputs import GroundingSample, collate
+
+    batch = collate([GroundingSample(command_token="bench", command=COMMAND, points=_frame_points(frame, config),
+                                     **image_inputs)])
+    with torch.inference_mode():
+        if not hasattr(model, "encode_text"):  # GBD: no separate text part
+            with FlopCounterMode(display=False) as counter:
+                model.predict(batch)
+            return {"gflop": counter.get_total_flops() / 1e9, "gflop_text": None}
+        with FlopCounterMode(display=False) as counter:
+            text = model.encode_text(batch["commands"])
+        gflop_text = counter.get_total_flops() / 1e9
+        with FlopCounterMode(display=False) as counter:
+            model(batch, text)
+    return {"gflop": counter.get_total_flops() / 1e9, "gflop_text": gflop_text}
+
+
+def prepare(config_name: str, checkpoint: str | None, backends: list[str], out_dir: str, threads: int) -> dict:
+    """Body of a config's preparation subprocess: count its GFLOP and export it for the exported backends.
+    Returns ``{gflop, gflop_text, exports: {backend: folder}, skipped: {backend: reason}}``."""
+    import torch
+
+    from models.export import ExportError, convert_to_openvino, export_model
+
+    torch.set_num_threads(threads)
+    model, config = _model_and_config(config_name, checkpoint)
+    frame = load_real_frame(samples_dir())
+    image_inputs = load_real_image(frame) if config["model"].get("image_encoder") is not None else {}
+    result = {**count_gflop(model, config, frame, image_inputs), "exports": {}, "skipped": {}}
+    wanted = [b for b in backends if b != "torch"]
+    if not wanted:
+        return result
+    onnx_dir = Path(out_dir) / "onnx"
+    try:
+        export_model(model, config, onnx_dir, "onnx", {"checkpoint": checkpoint, "config": config_name})
+    except ExportError as e:
+        result["skipped"] = {b: str(e) for b in wanted}
+        return result
+    if "onnxruntime" in wanted:
+        result["exports"]["onnxruntime"] = str(onnx_dir)
+    if "openvino" in wanted:
+        result["exports"]["openvino"] = str(convert_to_openvino(onnx_dir, Path(out_dir) / "openvino"))
+    return result
+
+
+def time_one(config_name: str, checkpoint: str | None, runs: int, warmup: int, threads: int, backend: str = "torch",
+             exported: str | None = None) -> dict:
+    """Body of one row (runs inside its own subprocess): ``backend`` on the model, or on its export folder."""
+    import torch
+
+    from models.backends import EXPORTED_BACKENDS, TorchBackend
     from models.inputs import GroundingSample, collate
 
     torch.set_num_threads(threads)
     frame = load_real_frame(samples_dir())
-    if checkpoint:
-        model = load_model(checkpoint)
-        config = json.loads((Path(checkpoint) / "config.json").read_text())
+    if backend == "torch":
+        model, config = _model_and_config(config_name, checkpoint)
+        runner = TorchBackend(model, config) if hasattr(model, "encode_text") else None  # GBD: predict only
     else:
-        config = load_config(config_name)
-        model = build_model(config).eval()
+        runner = EXPORTED_BACKENDS[backend](exported, threads=threads)
+        model, config = runner, runner.config
     use_filter = bool(config.get("data", {}).get("front_camera_filter", True))
     model_cfg = config.get("model", {})
     point_encoder = (model_cfg.get("detector") or model_cfg).get("point_encoder")  # GBD: its detector's
     image_inputs = load_real_image(frame) if config["model"].get("image_encoder") is not None else {}
 
-    def frame_once():
-        points = frame["points"]
-        if use_filter:
-            points = points[front_camera_mask(points, frame["lidar2cam"], frame["intrinsic"],
-                                              (frame["width"], frame["height"]))]
-        sample = GroundingSample(command_token="bench", command=COMMAND, points=points, **image_inputs)
-        return model.predict(collate([sample]))
+    text = runner.encode_text([COMMAND]) if runner is not None else None
+
+    def frame_once(cached: bool = True):
+        """What the node does per cloud: the front-camera filter, the batch, the head maps (text features cached
+        when the command arrived; ``cached=False``: encoded again, as before the cache) and the shared decode."""
+        sample = GroundingSample(command_token="bench", command=COMMAND, points=_frame_points(frame, config),
+                                 **image_inputs)
+        batch = collate([sample])
+        if runner is None:
+            return model.predict(batch)
+        features = text if cached else runner.encode_text(batch["commands"])
+        return runner.coder.decode_grounding(runner.head_maps(batch, features))
+
+    def timed(fn, n: int) -> list[float]:
+        times = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            fn()
+            times.append((time.perf_counter() - t0) * 1000.0)
+        return times
 
     with torch.inference_mode():
         for _ in range(warmup):
             frame_once()
-        times = []
-        for _ in range(runs):
-            t0 = time.perf_counter()
-            frame_once()
-            times.append((time.perf_counter() - t0) * 1000.0)
-    return {"name": Path(config_name).stem if not checkpoint else Path(checkpoint).parent.name,
+        times = timed(frame_once, runs)
+        extra = {}
+        if runner is not None:
+            extra = {"ms_median_text_per_cloud": float(np.median(timed(lambda: frame_once(cached=False), runs))),
+                     "text_ms": float(np.median(timed(lambda: runner.encode_text([COMMAND]), runs)))}
+    return {"name": row_name(config_name, checkpoint), "backend": backend,
             "ms_median": float(np.median(times)), "ms_p90": float(np.percentile(times, 90)),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "points": int(frame["points"].shape[0]), "front_camera_filter": use_filter, "image": bool(image_inputs),
-            "runs": runs, "model_type": model_cfg.get("type", "mssg"), "point_encoder": point_encoder}
+            "runs": runs, "model_type": model_cfg.get("type", "mssg"), "point_encoder": point_encoder, **extra}
 
 
 def machine_info(threads: int) -> dict:
     import torch
 
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+    info = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
             "cpu_count": os.cpu_count(), "threads": threads, "python": platform.python_version(),
             "torch": torch.__version__}
+    try:
+        info["load_average"] = list(os.getloadavg())  # a shared machine's load, at the start of the run
+    except OSError:
+        pass
+    for module in ("onnxruntime", "openvino"):
+        try:
+            info[module] = __import__(module).__version__
+        except ImportError:
+            pass
+    return info
+
+
+def matmul_gflops(threads: int, size: int = 2048, reps: int = 10) -> float:
+    """GFLOP/s of a size x size fp32 matmul on ``threads`` torch threads (median of ``reps`` after warm-up)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    for _ in range(3):
+        a @ b
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t0)
+    return 2.0 * size ** 3 / float(np.median(times)) / 1e9
 
 
 def format_table(rows: list[dict]) -> str:
-    head = f"{'name':<28} {'ms_median':>10} {'ms_p90':>9} {'peak_rss_mb':>12} {'points':>8}"
+    head = (f"{'name':<28} {'backend':<12} {'ms_median':>10} {'ms_p90':>9} {'peak_rss_mb':>12} {'gflop':>7} "
+            f"{'%matmul':>8} {'points':>8}")
     lines = [head, "-" * len(head)]
     for r in rows:
-        lines.append(f"{r['name']:<28} {r['ms_median']:>10.1f} {r['ms_p90']:>9.1f} {r['peak_rss_mb']:>12.0f} "
-                     f"{r['points']:>8d}")
+        gflop = f"{r['gflop']:>7.2f}" if r.get("gflop") is not None else f"{'':>7}"
+        pct = f"{r['pct_of_matmul']:>8.1f}" if r.get("pct_of_matmul") is not None else f"{'':>8}"
+        lines.append(f"{r['name']:<28} {r.get('backend', 'torch'):<12} {r['ms_median']:>10.1f} {r['ms_p90']:>9.1f} "
+                     f"{r['peak_rss_mb']:>12.0f} {gflop} {pct} {r['points']:>8d}")
     return "\n".join(lines)
 
 
@@ -135,40 +263,74 @@ def build_parser(prog: str = "python -m training.benchmark", description: str = 
     p.add_argument("--checkpoints", nargs="*", default=[], help="checkpoint dirs to time as extra rows")
     p.add_argument("--runs", type=int, default=20, help="timed runs per row (>= 20)")
     p.add_argument("--warmup", type=int, default=3, help="untimed warm-up runs")
-    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--threads", type=int, default=2, help="CPU threads of every backend")
+    p.add_argument("--backends", nargs="+", default=["torch"], choices=["torch", "onnxruntime", "openvino"],
+                   help="one row per config and backend (onnxruntime / openvino: the config's export)")
     p.add_argument("--json", type=Path, help=json_help)
     return p
 
 
+def _child(args_list: list[str], env: dict) -> dict:
+    out = subprocess.run([sys.executable, "-m", "training.benchmark", *args_list], capture_output=True, text=True,
+                         env=env)
+    if out.returncode != 0:
+        raise RuntimeError(f"benchmark child {' '.join(args_list)} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def run_rows(args, parser: argparse.ArgumentParser) -> dict:
-    """Time every config and checkpoint of ``args`` (one subprocess each), print the table and return
-    ``{machine, rows, ratios}``."""
+    """Time every (config or checkpoint, backend) of ``args`` (one subprocess each, after one preparation
+    subprocess per config: GFLOP and exports), print the table and return ``{machine, rows, ratios, skipped}``."""
+    import tempfile
+
     if args.runs < 20:
         parser.error("--runs must be >= 20")
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads),
                HF_HUB_OFFLINE="1")
-    rows = []
-    for config, checkpoint in [(c, "") for c in args.configs] + [("", c) for c in args.checkpoints]:
-        out = subprocess.run([sys.executable, "-m", "training.benchmark", "--runs", str(args.runs), "--warmup",
-                              str(args.warmup), "--threads", str(args.threads), "--_row", config, checkpoint],
-                             check=True, capture_output=True, text=True, env=env)
-        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-        print(format_table(rows[-1:]).splitlines()[-1], file=sys.stderr)
-    by_name = {r["name"]: r["ms_median"] for r in rows}
+    common = ["--runs", str(args.runs), "--warmup", str(args.warmup), "--threads", str(args.threads)]
+    backends = list(dict.fromkeys(args.backends))
+    machine = machine_info(args.threads)
+    machine["matmul_gflops"] = _child([*common, "--_matmul"], env)["gflops"]
+    rows, skipped = [], []
+    with tempfile.TemporaryDirectory(prefix="benchmark-exports-") as scratch:
+        for k, (config, checkpoint) in enumerate([(c, "") for c in args.configs] + [("", c) for c in args.checkpoints]):
+            name = row_name(config, checkpoint or None)
+            prepared = _child([*common, "--_prepare", config, checkpoint, str(Path(scratch) / str(k)), *backends], env)
+            for backend in backends:
+                if backend in prepared["skipped"]:
+                    skipped.append({"name": name, "backend": backend, "reason": prepared["skipped"][backend]})
+                    print(f"{name} / {backend}: skipped: {prepared['skipped'][backend]}", file=sys.stderr)
+                    continue
+                row = _child([*common, "--_row", config, checkpoint, backend,
+                              prepared["exports"].get(backend, "")], env)
+                row["gflop"], row["gflop_text"] = prepared["gflop"], prepared["gflop_text"]
+                row["pct_of_matmul"] = 100.0 * row["gflop"] / (row["ms_median"] / 1e3) / machine["matmul_gflops"]
+                rows.append(row)
+                print(format_table(rows[-1:]).splitlines()[-1], file=sys.stderr)
+    machine["matmul_gflops_after"] = _child([*common, "--_matmul"], env)["gflops"]
     ratios = {}
-    names = list(by_name)
+    torch_rows = {r["name"]: r["ms_median"] for r in rows if r["backend"] == "torch"}
+    names = list(torch_rows)
     for i, a in enumerate(names):
         for b in names[i + 1:]:
-            ratios[f"{a}_over_{b}"] = by_name[a] / by_name[b]
+            ratios[f"{a}_over_{b}"] = torch_rows[a] / torch_rows[b]
+    for r in rows:  # each exported backend against torch eager on the same config
+        if r["backend"] != "torch" and r["name"] in torch_rows:
+            ratios[f"{r['name']}_{r['backend']}_over_torch"] = r["ms_median"] / torch_rows[r["name"]]
     # the paper's claim (single shot is cheaper than detect-then-match): first MSSG / GBD pair on one point encoder
     pair = next(((m, g) for m in rows for g in rows if m.get("model_type") == "mssg" and g.get("model_type") == "gbd"
-                 and m.get("point_encoder") == g.get("point_encoder")), None)
+                 and m.get("point_encoder") == g.get("point_encoder") and m["backend"] == g["backend"] == "torch"),
+                None)
     if pair:
         ratios["mssg_over_gbd"] = pair[0]["ms_median"] / pair[1]["ms_median"]
-    result = {"machine": machine_info(args.threads), "rows": rows, "ratios": ratios}
+    result = {"machine": machine, "rows": rows, "ratios": ratios, "skipped": skipped}
     print(format_table(rows))
+    print(f"matmul 2048^2 fp32, {args.threads} threads: {machine['matmul_gflops']:.1f} GFLOP/s before the rows, "
+          f"{machine['matmul_gflops_after']:.1f} after")
     for k, v in ratios.items():
         print(f"{k}: {v:.3f}")
+    for s in skipped:
+        print(f"skipped {s['name']} / {s['backend']}: {s['reason']}")
     return result
 
 
@@ -181,11 +343,21 @@ def main(argv=None) -> int:
 
 def _main(argv=None) -> int:
     p = build_parser()
-    p.add_argument("--_row", nargs=2, metavar=("CONFIG", "CHECKPOINT"), help=argparse.SUPPRESS)
+    p.add_argument("--_row", nargs=4, metavar=("CONFIG", "CHECKPOINT", "BACKEND", "EXPORTED"), help=argparse.SUPPRESS)
+    p.add_argument("--_prepare", nargs="+", metavar="CONFIG CHECKPOINT OUT_DIR BACKEND", help=argparse.SUPPRESS)
+    p.add_argument("--_matmul", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args._matmul:
+        print(json.dumps({"gflops": matmul_gflops(args.threads)}))
+        return 0
+    if args._prepare:
+        config, checkpoint, out_dir, *backends = args._prepare
+        print(json.dumps(prepare(config, checkpoint or None, backends, out_dir, args.threads)))
+        return 0
     if args._row:
-        config, checkpoint = args._row
-        print(json.dumps(time_one(config, checkpoint or None, args.runs, args.warmup, args.threads)))
+        config, checkpoint, backend, exported = args._row
+        print(json.dumps(time_one(config, checkpoint or None, args.runs, args.warmup, args.threads, backend,
+                                  exported or None)))
         return 0
     result = run_rows(args, p)
     if args.json:

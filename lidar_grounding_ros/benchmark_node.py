@@ -13,7 +13,9 @@ Per rate it reports:
 - overhead: latency minus the node's model time and minus the time the cloud waited in the
   latest-only slot for the model to finish the previous one (``model_ms`` and ``wait_ms``, which the
   node writes into each marker): DDS both ways, conversion and front-camera filter (``prep``, also
-  shown alone), marker building. Goal: <= 5 ms;
+  shown alone), tracking (``track_ms``: the prior and its decodes; the node tracks by default, here with
+  a stationary ``/odom`` pose per cloud and the sample's LIDAR_TOP -> ego as ``lidar_to_base``), marker
+  building. Goal: <= 5 ms;
 - delivery: clouds that reached the node (grounded + dropped as stale, from the node's drop
   report) over clouds published; grounded = clouds that got a marker;
 - the node's RSS at start and end, and its peak.
@@ -52,7 +54,9 @@ def load_frame(samples: Path = SAMPLES) -> dict:
         raise FileNotFoundError(f"benchmark sweep {samples / SWEEP} not found (set LIDAR_GROUNDING_SAMPLES)")
     points = np.fromfile(samples / SWEEP, dtype=np.float32).reshape(-1, 5)
     cam = json.loads((samples / INFO).read_text())["data_list"][0]["images"]["CAM_FRONT"]
+    lidar2ego = json.loads((samples / INFO).read_text())["data_list"][0]["lidar_points"]["lidar2ego"]
     return {"points": points, "lidar2cam": np.asarray(cam["lidar2cam"], dtype=np.float64),
+            "lidar2ego": np.asarray(lidar2ego, dtype=np.float64),
             "intrinsic": np.asarray(cam["cam2img"], dtype=np.float64)[:3, :3], "width": 1600, "height": 900}
 
 
@@ -88,6 +92,7 @@ class _Harness:
         self.points = self.node.create_publisher(R.PointCloud2, "/bench/points", SENSOR_QOS)
         self.camera_info = self.node.create_publisher(R.CameraInfo, "/bench/camera_info", SENSOR_QOS)
         self.command = self.node.create_publisher(R.String, "/bench/command", COMMAND_QOS)
+        self.odom = self.node.create_publisher(R.Odometry, "/bench/odom", MARKER_QOS)  # as a driver: reliable
         self.received = {}
         self._lock = threading.Lock()
         self.node.create_subscription(R.Marker, "/grounding/marker", self._on_marker, MARKER_QOS)
@@ -119,7 +124,9 @@ def _start_node(model_dir: Path, frame: dict, log_path: Path, threads: int):
     command = [sys.executable, "-m", "lidar_grounding_ros.node", "--ros-args", "-p", f"model_path:={model_dir}",
                "-p", f"num_threads:={threads}", "-p", "drop_report_period:=0.5",
                "-p", "lidar_to_camera:=" + json.dumps(frame["lidar2cam"].ravel().tolist()),
-               "-r", "points:=/bench/points", "-r", "command:=/bench/command", "-r", "camera_info:=/bench/camera_info"]
+               "-p", "lidar_to_base:=" + json.dumps(frame["lidar2ego"].ravel().tolist()),
+               "-r", "points:=/bench/points", "-r", "command:=/bench/command", "-r", "camera_info:=/bench/camera_info",
+               "-r", "odom:=/bench/odom"]
     log = open(log_path, "w")
     return subprocess.Popen(command, cwd=REPO, env=ros_env(), stdout=log, stderr=subprocess.STDOUT,
                             start_new_session=True)
@@ -149,6 +156,10 @@ def run(model_dir, duration_s: float = 5.0, rates=(10.0, 20.0), threads: int = 2
             time.sleep(0.1)
         harness.command.publish(R.String(data=COMMAND))
         template = array_to_cloud(frame["points"], messages.make_header(R, 0, "LIDAR_TOP"))
+
+        def odometry(stamp_ns):  # a car standing still (the grounder tracks the same box cloud after cloud)
+            return messages.odometry_msg(R, messages.make_header(R, stamp_ns, "map"), "base_link", [0.0, 0.0, 0.0],
+                                         [1.0, 0.0, 0.0, 0.0])
         stamp = 1_000_000_000
         for warmup in range(3):  # model warm-up, not timed
             harness.camera_info.publish(info)
@@ -169,6 +180,7 @@ def run(model_dir, duration_s: float = 5.0, rates=(10.0, 20.0), threads: int = 2
                 stamp += 1
                 template.header.stamp = messages.ns_to_stamp(R, stamp)
                 harness.camera_info.publish(info)
+                harness.odom.publish(odometry(stamp))  # the ego pose of this cloud: tracking with ego motion
                 sent[stamp] = time.perf_counter()
                 harness.points.publish(template)
                 if i % max(int(rate / 2), 1) == 0:
@@ -182,6 +194,7 @@ def run(model_dir, duration_s: float = 5.0, rates=(10.0, 20.0), threads: int = 2
             model_ms = np.array([got[s][1].get("model_ms", np.nan) for s in order])
             wait_ms = np.array([got[s][1].get("wait_ms", np.nan) for s in order])
             preprocess_ms = np.array([got[s][1].get("preprocess_ms", np.nan) for s in order])
+            track_ms = np.array([got[s][1].get("track_ms", np.nan) for s in order])
             overhead = latency - model_ms - wait_ms
             half = len(order) // 2
             stale = _stale_total(log_path.read_text()) - stale_before
@@ -193,6 +206,8 @@ def run(model_dir, duration_s: float = 5.0, rates=(10.0, 20.0), threads: int = 2
                 "latency_ms_second_half_p50": _percentile(latency[half:], 50),
                 "model_ms_p50": _percentile(model_ms, 50), "wait_ms_p50": _percentile(wait_ms, 50),
                 "preprocess_ms_p50": _percentile(preprocess_ms, 50),
+                "track_ms_p50": _percentile(track_ms[np.isfinite(track_ms)], 50),
+                "tracked": int(np.isfinite(track_ms).sum()),
                 "overhead_ms_p50": _percentile(overhead, 50),
                 "overhead_ms_p95": _percentile(overhead, 95),
                 "rss_mb_start": rss[0], "rss_mb_end": rss[-1], "rss_mb_peak": float(np.nanmax(rss)),
@@ -209,7 +224,7 @@ def format_table(rows) -> str:
                ("lat p95", 8, "{latency_ms_p95:8.1f}"),
                ("1st/2nd half", 13, "{latency_ms_first_half_p50:6.1f}/{latency_ms_second_half_p50:<6.1f}"),
                ("model", 7, "{model_ms_p50:7.1f}"), ("wait", 6, "{wait_ms_p50:6.1f}"),
-               ("prep", 5, "{preprocess_ms_p50:5.1f}"),
+               ("prep", 5, "{preprocess_ms_p50:5.1f}"), ("track", 5, "{track_ms_p50:5.2f}"),
                ("overhead p50/p95", 16, "{overhead_ms_p50:7.2f}/{overhead_ms_p95:<8.2f}"),
                ("RSS MB start/end/peak", 22, "{rss_mb_start:10.0f}/{rss_mb_end:.0f}/{rss_mb_peak:.0f}")]
     lines = [" ".join(f"{name:>{width}}" for name, width, _ in columns)]

@@ -19,7 +19,7 @@ import math
 import threading
 import time
 from collections import Counter, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -27,6 +27,7 @@ import numpy as np
 
 from lidar_grounding_ros.pointcloud2 import DEFAULT_FIELDS, CloudError, cloud_to_array
 from models.inputs import GroundingSample, collate, front_camera_mask
+from models.tracking import TrackParams, Tracker, pose_matrix
 
 REPLACEMENT_CHARACTER = "\ufffd"
 # Image encodings the grounder converts to RGB (channels in order, bytes per pixel).
@@ -64,6 +65,13 @@ class GrounderParams:
     max_points: int = 300_000
     fields: Sequence[str] = DEFAULT_FIELDS
     drop_report_period: float = 10.0             # seconds between the node's drop reports
+    # tracking (models.tracking): the previous box as a prior on the next cloud's heatmap
+    track: bool = True
+    track_radius_m: float = TrackParams.radius_m
+    track_weight: float = TrackParams.weight
+    reacquire_score: float = TrackParams.reacquire_score
+    lidar_to_base: Optional[Sequence[float]] = None  # 16 floats, row-major LiDAR -> odometry child (base) frame
+    odom_sync_tolerance: float = 0.1             # seconds: the odometry pose nearest a cloud, at most this far
 
     def __post_init__(self):
         self.fields = tuple(self.fields)
@@ -87,6 +95,29 @@ class GrounderParams:
                 self.lidar_to_camera = parse_matrix(self.lidar_to_camera, "lidar_to_camera")
             except ValueError as e:
                 raise ParameterError(str(e)) from None
+        if not isinstance(self.track, (bool, np.bool_)):
+            raise ParameterError(f"track must be true or false, got {self.track!r}")
+        self.track = bool(self.track)
+        try:
+            self.track_params()
+        except ValueError as e:
+            raise ParameterError(str(e).replace("track parameter radius_m", "track_radius_m")
+                                 .replace("track parameter weight", "track_weight")
+                                 .replace("track parameter ", "")) from None
+        if not 0 <= self.odom_sync_tolerance < math.inf:
+            raise ParameterError(f"odom_sync_tolerance must be >= 0 s and finite, got {self.odom_sync_tolerance}")
+        if self.lidar_to_base is not None and len(self.lidar_to_base) == 0:
+            self.lidar_to_base = None
+        if self.lidar_to_base is not None:
+            try:
+                self.lidar_to_base = parse_matrix(self.lidar_to_base, "lidar_to_base")
+            except ValueError as e:
+                raise ParameterError(str(e)) from None
+
+    def track_params(self) -> TrackParams:
+        """The tracker's settings (models.tracking.TrackParams; ValueError on a bad value)."""
+        return replace(TrackParams(), radius_m=self.track_radius_m, weight=self.track_weight,
+                       reacquire_score=self.reacquire_score)
 
 
 def parse_matrix(values, name: str) -> np.ndarray:
@@ -235,6 +266,18 @@ def camera_info_from_msg(msg) -> CameraInfo:
     return CameraInfo(k.reshape(3, 3), int(msg.width), int(msg.height), _stamp_ns(msg.header))
 
 
+def odometry_pose(msg) -> np.ndarray:
+    """A nav_msgs/Odometry's pose (header frame <- child frame) as a 4x4 float64; InputError when unusable."""
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    values = [float(v) for v in (p.x, p.y, p.z, q.w, q.x, q.y, q.z)]
+    try:
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError("non-finite entries")
+        return pose_matrix(values[:3], values[3:])
+    except ValueError as e:
+        raise InputError("bad_odometry", f"odometry pose {values} is unusable ({e}); dropped") from None
+
+
 def subsample(points: np.ndarray, max_points: int) -> np.ndarray:
     """Evenly spaced points in their original order: deterministic, keeps the scan's coverage."""
     n = points.shape[0]
@@ -274,6 +317,11 @@ class GrounderCore:
         self._last_header = (0, "")
         self._warned: set = set()
         self._last_log: dict = {}
+        # tracking state (models.tracking): one Tracker for the standing command, reset by every command message
+        self._tracker = Tracker(self.model_coder, self.params.track_params()) if self.model_coder is not None else None
+        self._track_generation = 0
+        self._odometry: deque = deque(maxlen=400)  # (stamp ns, odom <- base 4x4)
+        self._lidar_to_base = self.params.lidar_to_base
         if self.n_sweeps:
             self._once("sweeps", "warning", f"the checkpoint was trained with n_sweeps={self.n_sweeps}; the node "
                        "feeds single sweeps with a zero time-lag channel (no TF for motion compensation)")
@@ -317,6 +365,12 @@ class GrounderCore:
             self.params = params
             if "lidar_to_camera" in changes:
                 self._lidar_to_camera = params.lidar_to_camera
+            if "lidar_to_base" in changes:
+                self._lidar_to_base = params.lidar_to_base
+            if self._tracker is not None:
+                self._tracker.params = params.track_params()
+                if not params.track:
+                    self._tracker.reset()
         return params
 
     def warm_up(self) -> float:
@@ -410,6 +464,7 @@ class GrounderCore:
             with self._lock:
                 had = self._command is not None
                 self._command = None
+                self._reset_track()
                 stamp, frame = self._last_header
             self.log.info("empty command: grounding stopped" + ("" if had else " (none was active)"))
             return Grounding(stamp, frame, "", reason="cleared")
@@ -420,8 +475,15 @@ class GrounderCore:
             self.log.error(f"text encoder failed on the command: {type(e).__name__}: {e}")
         with self._lock:
             self._command = text
+            self._reset_track()
         self.log.info(f"command: {self.short(text)!r}")
         return None
+
+    def _reset_track(self) -> None:
+        """A new command message (even with the same text) or an empty one: the track starts over (under _lock)."""
+        self._track_generation += 1
+        if self._tracker is not None:
+            self._tracker.reset()
 
     def _check_length(self, text: str) -> None:
         """Warn when the tokenizer will truncate (the model reads the text as offline, truncated alike)."""
@@ -476,6 +538,37 @@ class GrounderCore:
             return
         with self._lock:
             self._lidar_to_camera = matrix
+
+    def set_lidar_to_base(self, values) -> None:
+        """Override the ``lidar_to_base`` parameter (e.g. from a bag's ``/LIDAR_TOP/lidar_to_base``)."""
+        try:
+            matrix = parse_matrix(values, "lidar_to_base")
+        except ValueError as e:
+            self.drop(InputError("bad_extrinsic", f"{e}; dropped"))
+            return
+        with self._lock:
+            self._lidar_to_base = matrix
+
+    def add_odometry(self, msg) -> None:
+        """Keep a nav_msgs/Odometry pose (odom <- base, its header stamp) for the tracker's ego motion."""
+        try:
+            pose = odometry_pose(msg)
+        except InputError as e:
+            self.drop(e)
+            return
+        with self._lock:
+            self._odometry.append((_stamp_ns(msg.header), pose))
+
+    def lidar_pose(self, stamp_ns: int) -> Optional[np.ndarray]:
+        """odom <- LiDAR at a cloud's stamp: the odometry pose nearest in time (within odom_sync_tolerance) x
+        lidar_to_base; None without either."""
+        tolerance_ns = self.params.odom_sync_tolerance * 1e9
+        with self._lock:
+            lidar_to_base, candidates = self._lidar_to_base, list(self._odometry)
+        if lidar_to_base is None or not candidates:
+            return None
+        stamp, pose = min(candidates, key=lambda item: abs(item[0] - stamp_ns))
+        return pose @ lidar_to_base if abs(stamp - stamp_ns) <= tolerance_ns else None
 
     def add_image(self, msg) -> None:
         """Keep an Image for time sync; validated now, converted only when the model uses it."""
@@ -572,6 +665,48 @@ class GrounderCore:
             return {}
         return {"image": image, "cam_intrinsic": camera.intrinsic, "lidar2cam": lidar_to_camera}
 
+    def _predict(self, batch: dict, stamp_ns: int, command: str) -> tuple[np.ndarray, float, float]:
+        """(box, score, track ms) of one cloud. With ``track`` on (and a heatmap model) the head maps are decoded
+        by the standing command's Tracker (models.tracking: prior from the previous box, moved by the ego
+        motion when odometry and lidar_to_base are there, else in the sensor frame; re-acquire below
+        reacquire_score); otherwise a fresh argmax."""
+        import torch
+
+        params = self.params
+        if params.track and self._tracker is None:
+            self._once("track_unsupported", "warning", f"track is on but {type(self.model).__name__} has no "
+                       "grounding heatmap to put a prior on: every cloud is grounded afresh (logged once)")
+        with self._lock:
+            generation = self._track_generation
+            tracking = params.track and self._tracker is not None and command == self._command
+        with torch.inference_mode():
+            maps = self.backend.head_maps(batch, self.text_features(command))
+        if not tracking:
+            out = self.model_coder.decode_grounding(maps)
+            return out["boxes"][0].detach().cpu().numpy().astype(np.float64), float(out["scores"][0]), 0.0
+        started = time.perf_counter()
+        pose = self.lidar_pose(stamp_ns)
+        with self._lock:
+            if generation != self._track_generation:  # a new command arrived meanwhile: its track starts clean
+                tracker = Tracker(self._tracker.coder, self._tracker.params)
+            else:
+                tracker = self._tracker
+            had_track = tracker.active
+            step = tracker.step(maps, stamp_ns, pose)
+        if had_track and not step.ego_motion:
+            self._once("track_sensor_frame", "warning",
+                       "tracking without ego motion: " + ("lidar_to_base is not set" if self._lidar_to_base is None
+                                                          else f"no odometry within {params.odom_sync_tolerance} s "
+                                                               "of the cloud") +
+                       "; the prior stays in the sensor frame with a "
+                       f"{tracker.params.sensor_frame_radius_scale:g}x wider radius (logged once)")
+        if step.mode == "reacquired":
+            why = (f"the tracked object's score {step.tracked_score:.3f} < reacquire_score "
+                   f"{tracker.params.reacquire_score}" if step.tracked_score < tracker.params.reacquire_score
+                   else "an object far from the track outweighed the prior")
+            self._throttled("reacquired", "info", f"track re-acquired: {why}")
+        return step.box, step.score, 1e3 * (time.perf_counter() - started)
+
     def ground(self, msg, command: Optional[str] = None) -> Optional[Grounding]:
         """Ground a command in one PointCloud2; None when there is nothing to publish.
 
@@ -597,18 +732,17 @@ class GrounderCore:
         prepared = time.perf_counter()
         sample = GroundingSample(command_token=f"ros:{stamp_ns}", command=command, points=points,
                                  timestamp=stamp_ns // 1000, **image_inputs)
-        batch = collate([sample], device=self.device)
-        out = self.model_coder.decode_grounding(self.backend.head_maps(batch, self.text_features(command)))
-        box = out["boxes"][0].detach().cpu().numpy().astype(np.float64)
-        score = float(out["scores"][0])
+        box, score, track_ms = self._predict(collate([sample], device=self.device), stamp_ns, command)
         done = time.perf_counter()
         with self._lock:
             cleared = self._command is None
         if cleared:  # an empty command arrived while the model ran: its DELETE must stay the last word
             self.drops.add("command_cleared")
             return None
-        timings = {"preprocess_ms": 1e3 * (prepared - start), "model_ms": 1e3 * (done - prepared),
+        timings = {"preprocess_ms": 1e3 * (prepared - start), "model_ms": 1e3 * (done - prepared) - track_ms,
                    "points": int(points.shape[0])}
+        if track_ms:
+            timings["track_ms"] = track_ms  # the prior and both decodes: not in model_ms, so it counts as overhead
         min_score = self.params.min_score
         if not (score >= min_score):
             self._throttled("low_score", "info", f"score {score:.3f} < min_score {min_score}: "

@@ -16,11 +16,17 @@ Subscribes (relative names, remap with ``--ros-args -r``):
   ``image``        sensor_msgs/Image (optional): for checkpoints with an image branch.
   ``lidar_to_camera`` std_msgs/Float64MultiArray (optional, 16 floats): overrides the parameter, e.g.
                    from a bag's per-frame ``/CAM_FRONT/lidar_to_camera``.
+  ``odom``         nav_msgs/Odometry (optional, best effort): the ego pose for tracking; the pose nearest each
+                   cloud's stamp (within ``odom_sync_tolerance``) x ``lidar_to_base`` moves the tracked box into
+                   the new cloud's frame. Without it the prior stays in the sensor frame, wider (said once).
+  ``lidar_to_base`` std_msgs/Float64MultiArray (optional, 16 floats, latched): overrides the parameter.
+Tracking (``track``, on by default; models/tracking.py): a standing command keeps its object from cloud to
+cloud; a new command message, even with the same text, starts a new track.
 Publishes:
   ``grounding/marker``   visualization_msgs/Marker: ns ``grounding``, id 0, CUBE (ADD or DELETE), the
                          cloud's header, pose = box centre + yaw, scale = (l, w, h), colour by score;
-                         text = JSON {score, command, wait_ms, preprocess_ms, model_ms} (RViz ignores
-                         it): time waiting for the model, conversion + filtering, model.
+                         text = JSON {score, command, wait_ms, preprocess_ms, model_ms[, track_ms]} (RViz
+                         ignores it): time waiting for the model, conversion + filtering, model, tracking.
   ``grounding/markers``  visualization_msgs/MarkerArray: that box plus a TEXT_VIEW_FACING label.
   ``grounding/processing_time_ms`` std_msgs/Float64, per grounded cloud: from taking the cloud to its
                          published marker (conversion, filter, model), without the wait (Autoware's convention).
@@ -56,7 +62,7 @@ from lidar_grounding_ros.core import (CheckpointError, GrounderCore, GrounderPar
                                      ParameterError)
 from lidar_grounding_ros.dds import ensure_ros_env
 from lidar_grounding_ros.pointcloud2 import DEFAULT_FIELDS
-from lidar_grounding_ros.qos import COMMAND_QOS, DIAGNOSTICS_QOS, MARKER_QOS, SENSOR_QOS
+from lidar_grounding_ros.qos import COMMAND_QOS, DIAGNOSTICS_QOS, MARKER_QOS, ODOM_QOS, SENSOR_QOS
 
 
 class ParameterSpec(NamedTuple):
@@ -86,6 +92,18 @@ PARAMETERS: dict[str, ParameterSpec] = {
                                                         "(missing ones are zeros)"),
     "num_threads": ParameterSpec(0, True, "CPU threads of the backend (0: its default)"),
     "drop_report_period": ParameterSpec(10.0, False, "s between the log lines counting dropped messages"),
+    "track": ParameterSpec(True, False, "track the standing command: the previous box, moved by the ego motion, is "
+                                        "a prior on the next cloud's heatmap (false: every cloud afresh)"),
+    "track_radius_m": ParameterSpec(3.0, False, "m: sigma of the tracking prior around the predicted box centre "
+                                                "(grows with the time between clouds; wider without odometry)"),
+    "track_weight": ParameterSpec(6.0, False, "logit bonus of the tracking prior at the predicted centre"),
+    "reacquire_score": ParameterSpec(0.005, False, "the tracked object's own score below it: the track is given "
+                                                  "up and the best box of the cloud taken (re-acquire)"),
+    "lidar_to_base": ParameterSpec(Parameter.Type.DOUBLE_ARRAY, False,
+                                   "16 floats, row-major rigid 4x4 LiDAR -> odometry child (base) frame, for the ego "
+                                   "motion from odom; the lidar_to_base topic overrides it; unset: no ego motion"),
+    "odom_sync_tolerance": ParameterSpec(0.1, False, "s: the odom pose nearest in time to a cloud is used when at "
+                                                     "most this far from it"),
 }
 READ_ONLY_REASON = "{name} is read-only: it is read once at start-up; restart the node to change it"
 
@@ -122,11 +140,20 @@ class GrounderNode(Node):
             extrinsic = value("lidar_to_camera").value
         except ParameterUninitializedException:  # not given: only needed with the front-camera filter
             extrinsic = None
+        try:
+            lidar_to_base = value("lidar_to_base").value
+        except ParameterUninitializedException:  # not given: tracking without ego motion
+            lidar_to_base = None
         params = GrounderParams(min_score=value("min_score").value,
                                 image_sync_tolerance=value("image_sync_tolerance").value,
                                 lidar_to_camera=list(extrinsic) if extrinsic is not None else None,
                                 max_points=value("max_points").value, fields=list(value("fields").value),
-                                drop_report_period=value("drop_report_period").value)
+                                drop_report_period=value("drop_report_period").value,
+                                track=value("track").value, track_radius_m=value("track_radius_m").value,
+                                track_weight=value("track_weight").value,
+                                reacquire_score=value("reacquire_score").value,
+                                lidar_to_base=list(lidar_to_base) if lidar_to_base is not None else None,
+                                odom_sync_tolerance=value("odom_sync_tolerance").value)
         self.core = GrounderCore.from_checkpoint(value("model_path").value, value("device").value, params,
                                                  logger=self.get_logger(), backend=value("backend").value,
                                                  num_threads=threads)
@@ -149,6 +176,9 @@ class GrounderNode(Node):
         self.create_subscription(self.types.Float64MultiArray, "lidar_to_camera",
                                  lambda msg: self.core.set_lidar_to_camera(msg.data), COMMAND_QOS)
         self.create_subscription(self.types.Image, "image", self.core.add_image, SENSOR_QOS)
+        self.create_subscription(self.types.Odometry, "odom", self.core.add_odometry, ODOM_QOS)
+        self.create_subscription(self.types.Float64MultiArray, "lidar_to_base",
+                                 lambda msg: self.core.set_lidar_to_base(msg.data), COMMAND_QOS)
         self.create_subscription(self.types.PointCloud2, "points", self._on_cloud, SENSOR_QOS)
         self._drop_timer = self.create_timer(params.drop_report_period, self._report_drops)
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -180,7 +210,7 @@ class GrounderNode(Node):
             if spec.read_only:
                 return SetParametersResult(successful=False, reason=READ_ONLY_REASON.format(name=parameter.name))
             value = parameter.value
-            changes[parameter.name] = list(value) if parameter.name == "lidar_to_camera" else value
+            changes[parameter.name] = list(value) if parameter.name in ("lidar_to_camera", "lidar_to_base") else value
         if not changes:
             return SetParametersResult(successful=True)
         old_period = self.core.params.drop_report_period
@@ -192,7 +222,7 @@ class GrounderNode(Node):
         if params.drop_report_period != old_period:
             self.destroy_timer(self._drop_timer)
             self._drop_timer = self.create_timer(params.drop_report_period, self._report_drops)
-        shown = {k: ("unset" if k == "lidar_to_camera" and params.lidar_to_camera is None else v)
+        shown = {k: ("unset" if k in ("lidar_to_camera", "lidar_to_base") and getattr(params, k) is None else v)
                  for k, v in changes.items()}
         self.get_logger().info("parameters set: " + ", ".join(f"{k} {v}" for k, v in shown.items()))
         return SetParametersResult(successful=True)

@@ -14,7 +14,9 @@ gives head maps (torch, exported ones):
 2. **Prior.** ``bonus = weight * exp(-d^2 / (2 sigma^2))`` over the cell centres, ``d`` the distance to the
    predicted centre, ``sigma = radius_m + speed_sigma * dt`` (``unknown_speed_sigma`` before a velocity
    is known); cells farther than ``max_speed_mps * dt + 3 sigma`` (a jump no plausible object speed
-   explains) get ``-jump_penalty * weight``.
+   explains) get ``-jump_penalty * weight``, and so do the cells that are no local maximum (3 x 3) of the
+   heatmap (``peaks_only``): the prior chooses among the objects the model sees, it never makes a box
+   where the model sees none.
 3. **Decide.** The prior's argmax is the tracked object. Its **score** is the model's own probability of
    that cell (the softmax of the heatmap logits *without* the prior, the scale of the node's
    ``min_score``). Below ``reacquire_score`` the track is given up and the fresh argmax is taken (an
@@ -47,9 +49,9 @@ class TrackParams:
     value. The first four are the node's run-time parameters ``track_radius_m``, ``track_weight``,
     ``reacquire_score`` (``track`` switches the tracker on and off)."""
 
-    radius_m: float = 2.0                  # sigma of the Gaussian prior at dt = 0, m
-    weight: float = 4.0                    # logit bonus at the predicted centre
-    reacquire_score: float = 0.02          # the tracked cell's own probability below it: re-acquire
+    radius_m: float = 3.0                  # sigma of the Gaussian prior at dt = 0, m
+    weight: float = 6.0                    # logit bonus at the predicted centre
+    reacquire_score: float = 0.005         # the tracked cell's own probability below it: re-acquire
     max_speed_mps: float = 25.0            # an object moving faster than this is not the tracked one
     jump_penalty: float = 1.0              # x weight: the logit penalty beyond the plausible-jump gate
     speed_sigma: float = 2.0               # m/s: sigma grows with dt once a velocity is known
@@ -57,10 +59,15 @@ class TrackParams:
     sensor_frame_radius_scale: float = 2.0  # no ego motion (no odometry): sigma this much wider
     velocity_smoothing: float = 0.5        # weight of the newest displacement in the velocity estimate
     max_dt_s: float = 2.0                  # a longer gap between two clouds: no prior (re-acquire)
+    peaks_only: bool = True                # the prior picks among the heatmap's local maxima (3x3) only
 
     def __post_init__(self):
         for f in fields(self):
             value = getattr(self, f.name)
+            if f.name == "peaks_only":
+                if not isinstance(value, bool):
+                    raise ValueError(f"track parameter peaks_only must be true or false, got {value!r}")
+                continue
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"track parameter {f.name} must be a finite number, got {value!r}")
         for name in ("radius_m", "max_speed_mps", "sensor_frame_radius_scale", "max_dt_s"):
@@ -204,6 +211,10 @@ class Tracker:
         if heatmap.shape[0] != 1 or heatmap.shape[1] != 1:
             raise ValueError(f"Tracker.step takes one command's maps, heatmap (1, 1, H, W); got {tuple(heatmap.shape)}")
         bonus = self.bonus(heatmap.shape[-2:], stamp_ns, pose, device=heatmap.device)
+        if bonus is not None and self.params.peaks_only:
+            logits = heatmap[0, 0].float()
+            peak = logits == torch.nn.functional.max_pool2d(logits[None, None], 3, stride=1, padding=1)[0, 0]
+            bonus = torch.where(peak, bonus, torch.full_like(bonus, -self.params.jump_penalty * self.params.weight))
         fresh = self.coder.decode_grounding(maps)
         ego = pose is not None and self._state is not None and self._state.pose is not None
         mode, chosen, tracked_score = FRESH, fresh, float("nan")

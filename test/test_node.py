@@ -225,7 +225,9 @@ def test_every_parameter_says_its_kind():
 
     assert {"model_path", "device", "fields", "num_threads"} == {n for n, s in node.PARAMETERS.items() if s.read_only}
     runtime = {n for n, s in node.PARAMETERS.items() if not s.read_only}
-    assert runtime == {"min_score", "image_sync_tolerance", "max_points", "drop_report_period", "lidar_to_camera"}
+    assert runtime == {"min_score", "image_sync_tolerance", "max_points", "drop_report_period", "lidar_to_camera",
+                       "track", "track_radius_m", "track_weight", "reacquire_score", "lidar_to_base",
+                       "odom_sync_tolerance"}
     assert runtime <= {f.name for f in fields(GrounderParams)}
     for name, spec in node.PARAMETERS.items():
         kind = "read-only" if spec.read_only else "run-time"
@@ -299,7 +301,9 @@ def test_runtime_parameters_apply_validate_and_refuse_read_only(checkpoint, test
         for name, value, reason in (("min_score", "high", "Wrong parameter type"),
                                     ("max_points", 0, "max_points must be >= 1"),
                                     ("lidar_to_camera", [1.0] * 5, "16 floats"),
-                                    ("drop_report_period", 0.0, "drop_report_period must be > 0")):
+                                    ("drop_report_period", 0.0, "drop_report_period must be > 0"),
+                                    ("track_radius_m", -1.0, "track_radius_m must be > 0"),
+                                    ("lidar_to_base", [1.0] * 5, "16 floats")):
             [result] = params.set(**{name: value})
             assert not result.successful and reason in result.reason, (name, result.reason)
         assert params.get("min_score", "max_points", "drop_report_period") == {
@@ -321,6 +325,12 @@ def test_runtime_parameters_apply_validate_and_refuse_read_only(checkpoint, test
         tester.wait_for(lambda: "more than max_points=1000: subsampled evenly" in node_log(), 10,
                         "the max_points warning", node_log)
         assert list(params.get("lidar_to_camera")["lidar_to_camera"]) == identity
+        # 5. Tracking settings (issue 16) at run time: applied, and the next cloud is grounded afresh with track off
+        results = params.set(track_weight=1.5, lidar_to_base=identity, track=False)
+        assert all(r.successful for r in results), [r.reason for r in results]
+        assert params.get("track", "track_weight") == {"track": False, "track_weight": 1.5}
+        tester.points.publish(cloud_msg(points, stamp + 3))
+        assert "track_ms" not in messages.marker_payload(marker_of(stamp + 3))
         text = node_log()
         for line in ("parameters set: min_score 2.0", "parameter set refused: max_points must be >= 1",
                      "parameters set: drop_report_period 0.5"):

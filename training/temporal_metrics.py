@@ -163,29 +163,22 @@ def evaluate_temporal_predictions(predictions: list[dict], ground_truth: dict, *
     }
 
 
-def _pct(value: float) -> str:
-    return f"{100.0 * value:6.1f}"
-
-
 def format_temporal(results: dict) -> str:
     """Side by side: ``results`` = {label: result}, e.g. {"track off": ..., "track on": ...}."""
-    labels = list(results)
-    width = max(12, *(len(label) + 2 for label in labels))
     first = next(iter(results.values()))
+    rows = [("BEV AP@A / @B (all frames)", lambda r: f"{r['bev_ap']['A']:.1f}/{r['bev_ap']['B']:.1f}"),
+            ("3D AP@A / @B (all frames)", lambda r: f"{r['3d_ap']['A']:.1f}/{r['3d_ap']['B']:.1f}"),
+            ("switch rate %", lambda r: f"{100 * r['switch_rate']:.1f} ({r['num_switches']}/{r['num_switch_pairs']})"),
+            ("track rate %", lambda r: f"{100 * r['track_rate']:.1f}"),
+            ("track rate % (>= 2 frames)", lambda r: f"{100 * r['track_rate_multi_frame']:.1f}"),
+            ("BEV AP@A later frames", lambda r: f"{r['later']['bev_ap']['A']:.1f}")]
+    rows += [(f"BEV AP@A offset {k} (n={first['per_offset'][k]['count']})",
+              lambda r, k=k: f"{r['per_offset'][k]['bev_ap']['A']:.1f}" if k in r["per_offset"] else "-")
+             for k in first["per_offset"]]
+    cells = [[fn(r) for r in results.values()] for _, fn in rows]
+    width = max(len(c) for c in [*results, *(c for row in cells for c in row)]) + 3
     lines = [f"Temporal grounding on {first['num_commands']} commands, {first['num_frames']} frames "
              f"({first['num_commands_multi_frame']} commands with >= 2 frames)",
-             f"{'':<28}" + "".join(f"{label:>{width}}" for label in labels), "-" * (28 + width * len(labels))]
-
-    def line(name, fn):
-        lines.append(f"{name:<28}" + "".join(f"{fn(r):>{width}}" for r in results.values()))
-
-    line("BEV AP@A / @B (all frames)", lambda r: f"{r['bev_ap']['A']:.1f}/{r['bev_ap']['B']:.1f}")
-    line("3D AP@A / @B (all frames)", lambda r: f"{r['3d_ap']['A']:.1f}/{r['3d_ap']['B']:.1f}")
-    line("switch rate %", lambda r: _pct(r["switch_rate"]).strip() + f" ({r['num_switches']}/{r['num_switch_pairs']})")
-    line("track rate %", lambda r: _pct(r["track_rate"]).strip())
-    line("track rate % (>= 2 frames)", lambda r: _pct(r["track_rate_multi_frame"]).strip())
-    line("BEV AP@A later frames", lambda r: f"{r['later']['bev_ap']['A']:.1f}")
-    for k in first["per_offset"]:
-        line(f"BEV AP@A offset {k} (n={first['per_offset'][k]['count']})",
-             lambda r, k=k: f"{r['per_offset'][k]['bev_ap']['A']:.1f}" if k in r["per_offset"] else "-")
+             f"{'':<28}" + "".join(f"{label:>{width}}" for label in results), "-" * (28 + width * len(results))]
+    lines += [f"{name:<28}" + "".join(f"{c:>{width}}" for c in row) for (name, _), row in zip(rows, cells)]
     return "\n".join(lines)

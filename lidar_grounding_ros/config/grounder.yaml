@@ -40,3 +40,20 @@
     num_threads: 0
     # (run-time) s between the log lines counting dropped messages
     drop_report_period: 10.0
+    # (run-time) track the standing command: the previous box, moved by the ego motion, is a prior
+    # on the next cloud's heatmap (false: every cloud afresh)
+    track: true
+    # (run-time) m: sigma of the tracking prior around the predicted box centre (grows with the time
+    # between clouds; wider without odometry)
+    track_radius_m: 3.0
+    # (run-time) logit bonus of the tracking prior at the predicted centre
+    track_weight: 6.0
+    # (run-time) the tracked object's own score below it: the track is given up and the best box of
+    # the cloud taken (re-acquire)
+    reacquire_score: 0.005
+    # (run-time) no default. 16 floats, row-major rigid 4x4 LiDAR -> odometry child (base) frame, for
+    # the ego motion from odom; the lidar_to_base topic overrides it; unset: no ego motion.
+    # Example: nuScenes n015 (scene of the demo sweep), LIDAR_TOP -> ego.
+    # lidar_to_base: [0.00203327, 0.99970406, 0.02424172, 0.94371301, -0.99998051, 0.00217566, -0.00584864, 0.0, -0.00589965, -0.02422936, 0.99968904, 1.84022999, 0.0, 0.0, 0.0, 1.0]
+    # (run-time) s: the odom pose nearest in time to a cloud is used when at most this far from it
+    odom_sync_tolerance: 0.1

@@ -33,6 +33,7 @@ The exporter needs torch, onnx and onnxscript (``.[onnx]``), plus openvino for I
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import os
@@ -141,6 +142,42 @@ def _graph_modules():
             outputs, h_n = self.encoder.gru(self.encoder.embedding(input_ids))
             return torch.cat([h_n[-2], h_n[-1]], dim=1), outputs, attention_mask.bool()
 
+    class WindowAttentionGraph(nn.Module):
+        """``models.wsa.WindowAttention`` on a fixed grid, written for the engines: the padding mask is a constant
+        additive one (0 / -inf, every window has a real key) and the windows keep a (B, windows) layout, instead of
+        scaled_dot_product_attention's exported boolean mask and NaN guard (a Where over every attention weight)."""
+
+        def __init__(self, attn, grid_shape):
+            super().__init__()
+            self.qkv, self.proj, self.num_heads, self.window = attn.qkv, attn.proj, attn.num_heads, attn.window
+            h, w = int(grid_shape[0]), int(grid_shape[1])
+            s = self.window
+            self.pad_h, self.pad_w = (-h) % s, (-w) % s
+            hp, wp = h + self.pad_h, w + self.pad_w
+            valid = (torch.arange(hp) < h)[:, None] & (torch.arange(wp) < w)[None, :]
+            valid = valid.view(hp // s, s, wp // s, s).permute(0, 2, 1, 3).reshape(-1, s * s)  # (windows, s*s)
+            mask = torch.zeros(valid.shape).masked_fill(~valid, float("-inf"))[:, None, None, :]
+            self.register_buffer("mask", mask, persistent=False)  # (windows, 1, 1, s*s): keys only
+            self.padded = bool(self.pad_h or self.pad_w)
+
+        def forward(self, x):
+            b, h, w, c = x.shape
+            s, heads = self.window, self.num_heads
+            if self.padded:
+                x = torch.nn.functional.pad(x, (0, 0, 0, self.pad_w, 0, self.pad_h))
+            hp, wp = h + self.pad_h, w + self.pad_w
+            n = (hp // s) * (wp // s)
+            windows = x.reshape(b, hp // s, s, wp // s, s, c).permute(0, 1, 3, 2, 4, 5).reshape(b, n, s * s, c)
+            qkv = self.qkv(windows).reshape(b, n, s * s, 3, heads, c // heads).permute(3, 0, 1, 4, 2, 5)
+            q, k, v = qkv[0], qkv[1], qkv[2]  # (B, windows, heads, s*s, d)
+            scores = torch.matmul(q, k.transpose(-1, -2)) * (float(c // heads) ** -0.5)
+            if self.padded:
+                scores = scores + self.mask
+            out = torch.matmul(torch.softmax(scores, dim=-1), v)
+            out = self.proj(out.permute(0, 1, 3, 2, 4).reshape(b, n, s * s, c))
+            out = out.reshape(b, hp // s, wp // s, s, s, c).permute(0, 1, 3, 2, 4, 5).reshape(b, hp, wp, c)
+            return out[:, :h, :w]
+
     class FrameGraph(nn.Module):
         """Dense pillars + text vector -> head maps of MSSG (one cloud, B commands)."""
 
@@ -149,8 +186,17 @@ def _graph_modules():
             encoder = model.point_encoder
             voxelizer = encoder.voxelizer
             self.pfn = encoder.pfn
-            self.bev_backbone, self.fusion, self.wsa, self.head = (model.bev_backbone, model.fusion, model.wsa,
-                                                                   model.head)
+            self.bev_backbone, self.fusion, self.head = model.bev_backbone, model.fusion, model.head
+            # the WSA blocks with the engine-friendly attention (same weights; the torch model is not changed)
+            self.wsa = copy.copy(model.wsa)
+            self.wsa._modules = dict(model.wsa._modules)  # (a shallow copy shares the module dict)
+            self.wsa.blocks = nn.ModuleList()
+            grid = _head_grid(model)
+            for block in model.wsa.blocks:
+                clone = copy.copy(block)
+                clone._modules = dict(block._modules)
+                clone.attn = WindowAttentionGraph(block.attn, grid)
+                self.wsa.blocks.append(clone)
             self.ny, self.nx = encoder.bev_shape
             self.register_buffer("range_min", voxelizer.range_min.clone(), persistent=False)
             self.register_buffer("voxel", voxelizer.voxel.clone(), persistent=False)
@@ -186,6 +232,16 @@ def _graph_modules():
             return tuple(maps[name] for name in HEAD_OUTPUTS)
 
     return TextGraph, FrameGraph
+
+
+def _head_grid(model) -> tuple[int, int]:
+    """(H, W) of the maps the WSA blocks and the head run on: the BEV backbone's output for the pillar canvas."""
+    import torch
+
+    ny, nx = model.point_encoder.bev_shape
+    with torch.no_grad():
+        probe = model.bev_backbone.eval()(torch.zeros(1, model.point_encoder.out_channels, ny, nx))
+    return int(probe.shape[2]), int(probe.shape[3])
 
 
 def _example_inputs(model):

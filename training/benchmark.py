@@ -206,7 +206,17 @@ def time_one(config_name: str, checkpoint: str | None, runs: int, warmup: int, t
             "ms_median": float(np.median(times)), "ms_p90": float(np.percentile(times, 90)),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "points": int(frame["points"].shape[0]), "front_camera_filter": use_filter, "image": bool(image_inputs),
-            "runs": runs, "model_type": model_cfg.get("type", "mssg"), "point_encoder": point_encoder, **extra}
+            "runs": runs, "model_type": model_cfg.get("type", "mssg"), "point_encoder": point_encoder,
+            "load_average_1min": _load_average(), **extra}
+
+
+def _load_average():
+    """The machine's 1-minute load average after the row (rows run one after another: on a shared machine the
+    load may differ between them)."""
+    try:
+        return float(os.getloadavg()[0])
+    except OSError:
+        return None
 
 
 def machine_info(threads: int) -> dict:

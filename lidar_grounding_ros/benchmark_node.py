@@ -120,13 +120,15 @@ class _Harness:
         self.rclpy.shutdown(context=self.context)
 
 
-def _start_node(model_dir: Path, frame: dict, log_path: Path, threads: int):
+def _start_node(model_dir: Path, frame: dict, log_path: Path, threads: int, params=()):
     command = [sys.executable, "-m", "lidar_grounding_ros.node", "--ros-args", "-p", f"model_path:={model_dir}",
                "-p", f"num_threads:={threads}", "-p", "drop_report_period:=0.5",
                "-p", "lidar_to_camera:=" + json.dumps(frame["lidar2cam"].ravel().tolist()),
                "-p", "lidar_to_base:=" + json.dumps(frame["lidar2ego"].ravel().tolist()),
                "-r", "points:=/bench/points", "-r", "command:=/bench/command", "-r", "camera_info:=/bench/camera_info",
                "-r", "odom:=/bench/odom"]
+    for item in params:  # e.g. track:=false
+        command += ["-p", item]
     log = open(log_path, "w")
     return subprocess.Popen(command, cwd=REPO, env=ros_env(), stdout=log, stderr=subprocess.STDOUT,
                             start_new_session=True)
@@ -136,14 +138,15 @@ def _percentile(values, q) -> float:
     return float(np.percentile(values, q)) if len(values) else float("nan")
 
 
-def run(model_dir, duration_s: float = 5.0, rates=(10.0, 20.0), threads: int = 2, samples: Path = SAMPLES) -> list:
+def run(model_dir, duration_s: float = 5.0, rates=(10.0, 20.0), threads: int = 2, samples: Path = SAMPLES,
+        params=()) -> list:
     """One row per rate (see the module docstring); the node runs once for all rates."""
     os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
     ensure_ros_env()
     frame = load_frame(samples)
     harness = _Harness()
     log_path = Path(tempfile.mkstemp(prefix="grounder_benchmark_", suffix=".log")[1])
-    node = _start_node(Path(model_dir), frame, log_path, threads)
+    node = _start_node(Path(model_dir), frame, log_path, threads, params)
     R = harness.types
     info = messages.camera_info_msg(R, messages.make_header(R, 0, "CAM_FRONT"), frame["intrinsic"], frame["width"],
                                     frame["height"])
@@ -251,6 +254,8 @@ def _main(argv=None) -> int:
     parser.add_argument("--rates", type=float, nargs="+", default=[10.0, 20.0], help="cloud rates in Hz")
     parser.add_argument("--threads", type=int, default=2, help="torch threads in the node (default 2)")
     parser.add_argument("--json", help="also write the rows as JSON")
+    parser.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
+                        help="an extra node parameter, e.g. --param track:=false (the baseline without tracking)")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="grounder_benchmark_") as tmp:
         model_dir = args.model
@@ -260,7 +265,7 @@ def _main(argv=None) -> int:
 
             config = load_config(args.config)
             model_dir = save_model(build_model(config), config, Path(tmp) / "model")
-        rows = run(model_dir, args.duration, args.rates, args.threads)
+        rows = run(model_dir, args.duration, args.rates, args.threads, params=args.param)
     print(format_table(rows))
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")

@@ -185,8 +185,12 @@ class Tracker:
             sigma *= p.sensor_frame_radius_scale
         return xy, sigma, p.max_speed_mps * dt + 3.0 * sigma, ego
 
-    def bonus(self, grid_shape, stamp_ns: int, pose: Optional[np.ndarray] = None, device=None):
-        """The prior as a (H, W) float32 tensor to add to the heatmap logits, or None (no track, or a gap)."""
+    def bonus(self, grid_shape, stamp_ns: int, pose: Optional[np.ndarray] = None, device=None, heatmap=None):
+        """The prior as a (H, W) float32 tensor to add to the heatmap logits, or None (no track, or a gap). With
+        ``heatmap`` (H, W) and ``peaks_only``, the cells that are no 3 x 3 local maximum of it get the penalty.
+
+        Computed in numpy: a few thousand cells, and torch would split the exp over its intra-op threads, whose
+        wake-up costs milliseconds on a busy CPU (the node runs the model with 2 threads)."""
         predicted = self.predicted_center(stamp_ns, pose)
         if predicted is None:
             return None
@@ -194,13 +198,17 @@ class Tracker:
         shape = tuple(int(v) for v in grid_shape)
         if self._grid is None or self._grid[0] != shape:
             xs, ys = cell_centers(self.coder.origin, self.coder.cell_size, shape, dtype=torch.float64)
-            self._grid = (shape, xs, ys)
+            self._grid = (shape, xs.numpy(), ys.numpy())
         _, xs, ys = self._grid
         d2 = (xs[None, :] - cx) ** 2 + (ys[:, None] - cy) ** 2
         p = self.params
-        out = p.weight * torch.exp(-d2 / (2.0 * sigma * sigma))
-        out = torch.where(d2 > gate * gate, torch.full_like(out, -p.jump_penalty * p.weight), out)
-        return out.to(device=device, dtype=torch.float32)
+        # exp of at most -50 (2e-22 of the weight): no denormals either
+        out = p.weight * np.exp(-np.minimum(d2 / (2.0 * sigma * sigma), 50.0))
+        penalty = -p.jump_penalty * p.weight
+        out[d2 > gate * gate] = penalty
+        if heatmap is not None and p.peaks_only:
+            out[~local_maxima(heatmap)] = penalty
+        return torch.from_numpy(out.astype(np.float32)).to(device=device)
 
     # ------------------------------------------------------------------ decide + update
 
@@ -210,14 +218,10 @@ class Tracker:
         heatmap = maps["heatmap"]
         if heatmap.shape[0] != 1 or heatmap.shape[1] != 1:
             raise ValueError(f"Tracker.step takes one command's maps, heatmap (1, 1, H, W); got {tuple(heatmap.shape)}")
-        bonus = self.bonus(heatmap.shape[-2:], stamp_ns, pose, device=heatmap.device)
-        if bonus is not None and self.params.peaks_only:
-            logits = heatmap[0, 0].float()
-            peak = logits == torch.nn.functional.max_pool2d(logits[None, None], 3, stride=1, padding=1)[0, 0]
-            bonus = torch.where(peak, bonus, torch.full_like(bonus, -self.params.jump_penalty * self.params.weight))
-        fresh = self.coder.decode_grounding(maps)
+        logits = heatmap[0, 0].detach().float().cpu().numpy()
+        bonus = self.bonus(heatmap.shape[-2:], stamp_ns, pose, device=heatmap.device, heatmap=logits)
         ego = pose is not None and self._state is not None and self._state.pose is not None
-        mode, chosen, tracked_score = FRESH, fresh, float("nan")
+        mode, chosen, tracked_score = FRESH, None, float("nan")
         if bonus is not None:
             tracked = self.coder.decode_grounding(maps, bonus[None])
             index = int(tracked["index"][0])
@@ -232,6 +236,8 @@ class Tracker:
                 mode = TRACKED if near else REACQUIRED
             else:
                 mode = REACQUIRED
+        if chosen is None:  # no prior, or a re-acquire: the fresh argmax
+            chosen = self.coder.decode_grounding(maps)
         box = chosen["boxes"][0].detach().cpu().numpy().astype(np.float64)
         score = float(chosen["scores"][0])
         self._update(box, int(stamp_ns), pose, continued=mode == TRACKED)
@@ -261,6 +267,17 @@ class Tracker:
                 velocity = state.velocity
         self._state = _State(box=box.copy(), stamp_ns=stamp_ns, pose=None if pose is None else pose.copy(),
                              velocity=velocity)
+
+
+def local_maxima(values: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the cells not below any of their 8 neighbours (a 3 x 3 max filter, edges padded with -inf)."""
+    padded = np.pad(values, 1, constant_values=-np.inf)
+    h, w = values.shape
+    best = values.copy()
+    for dr in range(3):
+        for dc in range(3):
+            best = np.maximum(best, padded[dr:dr + h, dc:dc + w])
+    return values >= best
 
 
 def supports_tracking(model) -> bool:

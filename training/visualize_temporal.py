@@ -11,7 +11,8 @@ predicted centres up to this frame (red), moved into this frame by the ego poses
 the time since the command, the BEV IoU and whether the prediction is on the referred object. ``--baseline``
 adds a second row (e.g. tracking off above tracking on). ``--pick success`` draws a command tracked correctly in
 every frame (with ``--baseline``: one the baseline lost), ``--pick switch`` one whose box switches to another
-object (in ``--predictions``), the command with the most frames first.
+object (in ``--predictions``; a track that was right at the command's keyframe first), the command with the
+most frames first.
 """
 from __future__ import annotations
 
@@ -65,7 +66,8 @@ def pick(kind: str, result: dict, baseline: dict | None = None, min_frames: int 
         else:
             if _switches(row) == 0:
                 continue
-            rank = (other is not None and other["tracked"], True, n)
+            # a lost track first: right at the command's keyframe, then on another object
+            rank = (row["frames"][0]["correct"]["bev"]["A"], other is not None and other["tracked"], n)
         candidates.append((rank, row["command_token"]))
     if not candidates:
         raise ValueError(f"no command with >= {min_frames} frames fits --pick {kind}")

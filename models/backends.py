@@ -292,6 +292,9 @@ class OnnxRuntimeBackend(ExportedBackend):
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.log_severity_level = 3
+        # no busy-waiting between ops: on a shared CPU spinning threads cost more than they save (median frame
+        # 85-89 ms instead of 119-122 ms with spinning, on the lite config with the machine under load)
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
     def _run(self, graph, inputs: dict) -> list:
@@ -304,7 +307,22 @@ class OnnxRuntimeBackend(ExportedBackend):
 
 
 class OpenVINOBackend(ExportedBackend):
+    """OpenVINO CPU in f32. The frame graph is compiled for static shapes, the pillar count padded up to a power of
+    two (>= 256) with padding pillars (which land on the canvas row the graph drops): 20-25 % faster than its
+    dynamic-shape compile on the lite config; each new (pillars, commands) bucket compiles once (~0.5 s)."""
+
     name = "openvino"
+    MIN_PILLAR_BUCKET = 256
+
+    def _compile(self, model, what: str):
+        config = {"INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": "1"}
+        if self.threads > 0:
+            config["INFERENCE_NUM_THREADS"] = str(self.threads)
+        compiled = self._core.compile_model(model, "CPU", config)
+        precision = str(compiled.get_property("INFERENCE_PRECISION_HINT"))
+        if "32" not in precision:
+            raise BackendError(f"OpenVINO compiled {what} with inference precision {precision}, not f32")
+        return compiled, compiled.create_infer_request()
 
     def _load(self, path: Path):
         try:
@@ -313,19 +331,35 @@ class OpenVINOBackend(ExportedBackend):
             raise BackendError("backend openvino needs the openvino package: pip install '.[openvino]'") from e
         if not hasattr(self, "_core"):
             self._core = ov.Core()
-        config = {"INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": "1"}
-        if self.threads > 0:
-            config["INFERENCE_NUM_THREADS"] = str(self.threads)
-        compiled = self._core.compile_model(self._core.read_model(str(path)), "CPU", config)
-        precision = str(compiled.get_property("INFERENCE_PRECISION_HINT"))
-        if "32" not in precision:
-            raise BackendError(f"OpenVINO compiled {path.name} with inference precision {precision}, not f32")
-        return compiled, compiled.create_infer_request()
+        model = self._core.read_model(str(path))
+        static = "voxels" in {name for port in model.inputs for name in port.get_names()}
+        return {"path": path, "dynamic": None if static else self._compile(model, path.name), "static": {}}
 
     def _run(self, graph, inputs: dict) -> list:
-        compiled, request = graph
+        if graph["dynamic"] is not None:  # the text graph (dynamic token count)
+            compiled, request = graph["dynamic"]
+        else:
+            inputs = self._pad_pillars(inputs)
+            key = (len(inputs["voxels"]), len(inputs["text_pooled"]))
+            if key not in graph["static"]:
+                model = self._core.read_model(str(graph["path"]))
+                model.reshape({name: list(value.shape) for name, value in inputs.items()})
+                graph["static"][key] = self._compile(model, f"{graph['path'].name} for {key[0]} pillars")
+            compiled, request = graph["static"][key]
         request.infer(inputs)
         return [np.array(request.get_output_tensor(i).data) for i in range(len(compiled.outputs))]  # copies
+
+    def _pad_pillars(self, inputs: dict) -> dict:
+        pillars = len(inputs["voxels"])
+        bucket = max(self.MIN_PILLAR_BUCKET, 1 << int(np.ceil(np.log2(max(pillars, 1)))))
+        if bucket == pillars:
+            return inputs
+        pad = bucket - pillars
+        voxels, mask, coords = inputs["voxels"], inputs["voxel_mask"], inputs["voxel_coords"]
+        filler = np.array([[self.voxelizer.grid_size[1], 0]], dtype=np.int64)  # row ny: outside the canvas
+        return {**inputs, "voxels": np.concatenate([voxels, np.zeros((pad, *voxels.shape[1:]), voxels.dtype)]),
+                "voxel_mask": np.concatenate([mask, np.zeros((pad, mask.shape[1]), mask.dtype)]),
+                "voxel_coords": np.concatenate([coords, np.repeat(filler, pad, axis=0)])}
 
     def describe(self) -> str:
         import openvino as ov

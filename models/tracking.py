@@ -185,13 +185,15 @@ class Tracker:
             sigma *= p.sensor_frame_radius_scale
         return xy, sigma, p.max_speed_mps * dt + 3.0 * sigma, ego
 
-    def bonus(self, grid_shape, stamp_ns: int, pose: Optional[np.ndarray] = None, device=None, heatmap=None):
+    def bonus(self, grid_shape, stamp_ns: int, pose: Optional[np.ndarray] = None, device=None, heatmap=None,
+              predicted=None):
         """The prior as a (H, W) float32 tensor to add to the heatmap logits, or None (no track, or a gap). With
         ``heatmap`` (H, W) and ``peaks_only``, the cells that are no 3 x 3 local maximum of it get the penalty.
 
         Computed in numpy: a few thousand cells, and torch would split the exp over its intra-op threads, whose
         wake-up costs milliseconds on a busy CPU (the node runs the model with 2 threads)."""
-        predicted = self.predicted_center(stamp_ns, pose)
+        if predicted is None:
+            predicted = self.predicted_center(stamp_ns, pose)
         if predicted is None:
             return None
         (cx, cy), sigma, gate, _ = predicted
@@ -219,7 +221,9 @@ class Tracker:
         if heatmap.shape[0] != 1 or heatmap.shape[1] != 1:
             raise ValueError(f"Tracker.step takes one command's maps, heatmap (1, 1, H, W); got {tuple(heatmap.shape)}")
         logits = heatmap[0, 0].detach().float().cpu().numpy()
-        bonus = self.bonus(heatmap.shape[-2:], stamp_ns, pose, device=heatmap.device, heatmap=logits)
+        predicted = self.predicted_center(stamp_ns, pose)
+        bonus = None if predicted is None else self.bonus(heatmap.shape[-2:], stamp_ns, pose, device=heatmap.device,
+                                                          heatmap=logits, predicted=predicted)
         ego = pose is not None and self._state is not None and self._state.pose is not None
         mode, chosen, tracked_score = FRESH, None, float("nan")
         if bonus is not None:
@@ -229,7 +233,7 @@ class Tracker:
             tracked_score = float(probabilities[0, index])
             if tracked_score >= self.params.reacquire_score:
                 chosen = dict(tracked, scores=probabilities[:, index])
-                (cx, cy), sigma, _, _ = self.predicted_center(stamp_ns, pose)
+                (cx, cy), sigma, _, _ = predicted
                 box_xy = tracked["boxes"][0, :2].double().cpu().numpy()
                 # within the prior: the same object; beyond 3 sigma a much stronger object outweighed it
                 near = math.hypot(box_xy[0] - cx, box_xy[1] - cy) <= 3.0 * sigma
@@ -271,12 +275,11 @@ class Tracker:
 
 def local_maxima(values: np.ndarray) -> np.ndarray:
     """(H, W) bool: the cells not below any of their 8 neighbours (a 3 x 3 max filter, edges padded with -inf)."""
-    padded = np.pad(values, 1, constant_values=-np.inf)
     h, w = values.shape
-    best = values.copy()
-    for dr in range(3):
-        for dc in range(3):
-            best = np.maximum(best, padded[dr:dr + h, dc:dc + w])
+    padded = np.full((h + 2, w + 2), -np.inf, dtype=values.dtype)
+    padded[1:-1, 1:-1] = values
+    rows = np.maximum(np.maximum(padded[:-2], padded[1:-1]), padded[2:])  # (h, w + 2): max over the 3 rows
+    best = np.maximum(np.maximum(rows[:, :-2], rows[:, 1:-1]), rows[:, 2:])
     return values >= best
 
 

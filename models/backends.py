@@ -392,7 +392,8 @@ def load_backend(model_path, backend: str = "torch", device: str = "cpu", thread
     check_backend(backend)
     path = Path(model_path).expanduser()
     if not path.is_dir():
-        raise FileNotFoundError(f"model_path {path} is not a directory (a checkpoint or an exported folder)")
+        raise FileNotFoundError(f"checkpoint directory {path} does not exist (model_path takes a checkpoint or an "
+                                "exported folder)")
     if backend == "torch":
         if is_exported(path):
             raise BackendError(f"{path} is an exported folder: backend torch needs the checkpoint "

@@ -223,7 +223,8 @@ def test_every_parameter_says_its_kind():
     from lidar_grounding_ros import node
     from lidar_grounding_ros.core import GrounderParams
 
-    assert {"model_path", "device", "fields", "num_threads"} == {n for n, s in node.PARAMETERS.items() if s.read_only}
+    assert {"model_path", "device", "fields", "num_threads", "backend"} == {n for n, s in node.PARAMETERS.items()
+                                                                       if s.read_only}
     runtime = {n for n, s in node.PARAMETERS.items() if not s.read_only}
     assert runtime == {"min_score", "image_sync_tolerance", "max_points", "drop_report_period", "lidar_to_camera",
                        "track", "track_radius_m", "track_weight", "reacquire_score", "lidar_to_base",

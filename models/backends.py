@@ -219,7 +219,7 @@ class ExportedBackend:
 
     def encode_text(self, commands: Sequence[str]):
         """TextFeatures of numpy arrays: pooled (B, C), tokens (B, T, C) zero-padded, mask (B, T) bool; one text
-        graph run per command (unpadded, so the GRU encoder reads no padding)."""
+        graph run per command (unpadded, as the torch encoder reads a single command)."""
         from models.text_encoders import TextFeatures
 
         rows = []

@@ -7,7 +7,7 @@ What runs where (the exported backends, ``models.backends``):
 - **Tokenizer** (python, the ``tokenizers`` package; no transformers, no torch): the checkpoint's
   ``tokenizer.json``, truncated to ``text_encoder.max_length`` as the torch model does.
 - **text graph** (``text.onnx`` / ``text.xml``), once per command: ``input_ids`` (B, T) int64 and
-  ``attention_mask`` (B, T) int64 -> ``text_pooled`` (B, C) (the [CLS] / Bi-GRU vector the fusion reads),
+  ``attention_mask`` (B, T) int64 -> ``text_pooled`` (B, C) (the [CLS] vector the fusion reads),
   ``text_tokens`` (B, T, C) and ``text_mask`` (B, T) bool (what a word-level head reads).
 - **Voxelisation** (numpy, ``models.backends.PillarVoxelizer``): range filter, pillar index, the first
   ``max_points_per_voxel`` points of each pillar in input order, as ``models.point_encoders.Voxelizer``
@@ -24,7 +24,8 @@ What runs where (the exported backends, ``models.backends``):
 
 Not exportable (``ExportError``, a ValueError, naming the reason): VoxelNet (spconv sparse 3D convolutions
 have no ONNX / OpenVINO operator; retrain with pillars), GBD and the detector (not single-shot grounders:
-proposals, RoI pooling and NMS), MSSG + Img / attribute grounding (the image branch is not exported yet).
+proposals, RoI pooling and NMS), MSSG + Img / attribute grounding (the image branch is not exported yet), a Bi-GRU
+text encoder (torch.export fixes its token count).
 
 Files of an exported folder: ``manifest.json`` (format, graphs with input/output names, dtypes and shapes,
 the voxelizer and grid, the config it came from, the source weights' hash, tool versions),
@@ -82,8 +83,11 @@ def exportable(config: dict) -> None:
     if model.get("aux_detection") is not None:
         pass  # train-only head, never run by predict: exported without it
     text = (model.get("text_encoder") or {}).get("type")
-    if text not in ("bert", "gru"):
-        raise ExportError(f"model.text_encoder.type {text!r} is not exported (bert or gru)")
+    if text == "gru":
+        raise ExportError("model.text_encoder.type 'gru' is not exported: torch.export unrolls the Bi-GRU over a fixed "
+                          "token count (no dynamic command length); use a bert text encoder or backend torch")
+    if text != "bert":
+        raise ExportError(f"model.text_encoder.type {text!r} is not exported (bert only)")
 
 
 def weights_hash(model_dir) -> str:
@@ -126,21 +130,15 @@ def _graph_modules():
     from torch import nn
 
     class TextGraph(nn.Module):
-        """(input_ids, attention_mask) -> (pooled, tokens, mask): the text encoder's ``encode`` on ids."""
+        """(input_ids, attention_mask) -> (pooled, tokens, mask): the BERT text encoder's ``encode`` on ids."""
 
         def __init__(self, encoder):
             super().__init__()
             self.encoder = encoder
-            self.kind = "bert" if hasattr(encoder, "bert") else "gru"
 
         def forward(self, input_ids, attention_mask):
-            if self.kind == "bert":
-                hidden = self.encoder.bert(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state
-                return hidden[:, 0], hidden, attention_mask.bool()
-            # one command per call, unpadded (the backend tokenizes one at a time): the packed GRU of the
-            # torch encoder is then the plain GRU
-            outputs, h_n = self.encoder.gru(self.encoder.embedding(input_ids))
-            return torch.cat([h_n[-2], h_n[-1]], dim=1), outputs, attention_mask.bool()
+            hidden = self.encoder.bert(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state
+            return hidden[:, 0], hidden, attention_mask.bool()
 
     class WindowAttentionGraph(nn.Module):
         """``models.wsa.WindowAttention`` on a fixed grid, written for the engines: the padding mask is a constant

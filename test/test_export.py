@@ -271,6 +271,10 @@ def test_voxelnet_gbd_and_image_checkpoints_are_refused_with_the_reason(tmp_path
         (folder / "config.json").write_text(json.dumps(config))
         assert main(["--checkpoint", str(folder), "--format", "onnx", "--out", str(tmp_path / "out")]) == 2
         assert not (tmp_path / "out").exists()
+    gru = load_config("mssg_sim.yaml")
+    gru["model"]["text_encoder"] = {"type": "gru"}
+    with pytest.raises(ExportError, match="Bi-GRU"):
+        exportable(gru)
     with pytest.raises(Exception, match="exported folder"):
         load_backend(tmp_path / "nothing-here", "onnxruntime")
 

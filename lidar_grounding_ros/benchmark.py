@@ -5,7 +5,7 @@
     python -m lidar_grounding_ros.benchmark --pointcloud2 --json bench.json
 
 Takes every flag of ``python -m training.benchmark`` (``--configs``, ``--checkpoints``, ``--runs``,
-``--warmup``, ``--threads``, ``--json``) and times those rows first, the same way; then
+``--warmup``, ``--threads``, ``--backends``, ``--json``) and times those rows first, the same way; then
 ``--pointcloud2`` compares PointCloud2 -> numpy against the per-field copy
 (``lidar_grounding_ros.benchmark_pc2``, under ``pointcloud2``) and ``--node MODEL_DIR`` runs the
 grounder node on that checkpoint and reports end-to-end latency, node overhead, delivery and RSS at

@@ -692,7 +692,12 @@ class GrounderCore:
             else:
                 tracker = self._tracker
             had_track = tracker.active
-            step = tracker.step(maps, stamp_ns, pose)
+            # the tracker's prior, the one shared decode (model time, as without tracking), the tracker's decision
+            bonus = tracker.prior(maps, stamp_ns, pose)
+            decode_started = time.perf_counter()
+            decoded = self.model_coder.decode_grounding(maps, None if bonus is None else bonus[None])
+            decode_s = time.perf_counter() - decode_started
+            step = tracker.observe(maps, decoded, stamp_ns, pose)
         if had_track and not step.ego_motion:
             self._once("track_sensor_frame", "warning",
                        "tracking without ego motion: " + ("lidar_to_base is not set" if self._lidar_to_base is None
@@ -705,7 +710,7 @@ class GrounderCore:
                    f"{tracker.params.reacquire_score}" if step.tracked_score < tracker.params.reacquire_score
                    else "an object far from the track outweighed the prior")
             self._throttled("reacquired", "info", f"track re-acquired: {why}")
-        return step.box, step.score, 1e3 * (time.perf_counter() - started)
+        return step.box, step.score, 1e3 * (time.perf_counter() - started - decode_s)
 
     def ground(self, msg, command: Optional[str] = None) -> Optional[Grounding]:
         """Ground a command in one PointCloud2; None when there is nothing to publish.
@@ -742,7 +747,7 @@ class GrounderCore:
         timings = {"preprocess_ms": 1e3 * (prepared - start), "model_ms": 1e3 * (done - prepared) - track_ms,
                    "points": int(points.shape[0])}
         if track_ms:
-            timings["track_ms"] = track_ms  # the prior and both decodes: not in model_ms, so it counts as overhead
+            timings["track_ms"] = track_ms  # prior + decision (+ a re-acquire's decode): overhead, not model_ms
         min_score = self.params.min_score
         if not (score >= min_score):
             self._throttled("low_score", "info", f"score {score:.3f} < min_score {min_score}: "

@@ -215,33 +215,48 @@ class Tracker:
     # ------------------------------------------------------------------ decide + update
 
     def step(self, maps: dict, stamp_ns: int, pose: Optional[np.ndarray] = None) -> TrackStep:
-        """Ground one cloud: ``maps`` are one command's head maps (batch of 1: ``heatmap`` (1, 1, H, W), ...);
-        decodes with ``coder.decode_grounding`` (with and without the prior), picks and updates the track."""
+        """Ground one cloud: ``maps`` are one command's head maps (batch of 1: ``heatmap`` (1, 1, H, W), ...).
+        :meth:`prior`, then ``coder.decode_grounding(maps, prior)``, then :meth:`observe` (the node's core runs the
+        three itself, so the decode counts as model time there, as without tracking)."""
+        bonus = self.prior(maps, stamp_ns, pose)
+        decoded = self.coder.decode_grounding(maps, None if bonus is None else bonus[None])
+        return self.observe(maps, decoded, stamp_ns, pose)
+
+    def prior(self, maps: dict, stamp_ns: int, pose: Optional[np.ndarray] = None):
+        """The ``logit_bonus`` (H, W) for this cloud's decode, or None (no track yet, or a gap): the tracker
+        remembers what it predicted for :meth:`observe`."""
         heatmap = maps["heatmap"]
         if heatmap.shape[0] != 1 or heatmap.shape[1] != 1:
-            raise ValueError(f"Tracker.step takes one command's maps, heatmap (1, 1, H, W); got {tuple(heatmap.shape)}")
+            raise ValueError(f"Tracker takes one command's maps, heatmap (1, 1, H, W); got {tuple(heatmap.shape)}")
         logits = heatmap[0, 0].detach().float().cpu().numpy()
         predicted = self.predicted_center(stamp_ns, pose)
         bonus = None if predicted is None else self.bonus(heatmap.shape[-2:], stamp_ns, pose, device=heatmap.device,
                                                           heatmap=logits, predicted=predicted)
+        self._pending = (int(stamp_ns), logits, predicted if bonus is not None else None)
+        return bonus
+
+    def observe(self, maps: dict, decoded: dict, stamp_ns: int, pose: Optional[np.ndarray] = None) -> TrackStep:
+        """Decide on ``decoded`` (``decode_grounding`` of ``maps`` with :meth:`prior`'s bonus): keep it (tracked),
+        or re-acquire (the fresh argmax, decoded here); update the track."""
+        pending, self._pending = getattr(self, "_pending", None), None
+        if pending is None or pending[0] != int(stamp_ns):
+            raise RuntimeError("Tracker.observe needs the prior() of the same cloud first")
+        _, logits, predicted = pending
         ego = pose is not None and self._state is not None and self._state.pose is not None
-        mode, chosen, tracked_score = FRESH, None, float("nan")
-        if bonus is not None:
-            tracked = self.coder.decode_grounding(maps, bonus[None])
-            index = int(tracked["index"][0])
-            probabilities = torch.softmax(heatmap.flatten(1).float(), dim=1)
-            tracked_score = float(probabilities[0, index])
+        mode, chosen, tracked_score = FRESH, decoded, float("nan")
+        if predicted is not None:
+            index = int(decoded["index"][0])
+            shifted = np.exp(logits.astype(np.float64).ravel() - float(logits.max()))
+            tracked_score = float(shifted[index] / shifted.sum())  # the model's own probability, no prior
             if tracked_score >= self.params.reacquire_score:
-                chosen = dict(tracked, scores=probabilities[:, index])
+                chosen = dict(decoded, scores=decoded["scores"].new_tensor([tracked_score]))
                 (cx, cy), sigma, _, _ = predicted
-                box_xy = tracked["boxes"][0, :2].double().cpu().numpy()
+                box_xy = decoded["boxes"][0, :2].double().cpu().numpy()
                 # within the prior: the same object; beyond 3 sigma a much stronger object outweighed it
                 near = math.hypot(box_xy[0] - cx, box_xy[1] - cy) <= 3.0 * sigma
                 mode = TRACKED if near else REACQUIRED
             else:
-                mode = REACQUIRED
-        if chosen is None:  # no prior, or a re-acquire: the fresh argmax
-            chosen = self.coder.decode_grounding(maps)
+                mode, chosen = REACQUIRED, self.coder.decode_grounding(maps)  # the fresh argmax
         box = chosen["boxes"][0].detach().cpu().numpy().astype(np.float64)
         score = float(chosen["scores"][0])
         self._update(box, int(stamp_ns), pose, continued=mode == TRACKED)

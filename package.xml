@@ -17,6 +17,7 @@
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>nav_msgs</exec_depend>
 
   <!-- Python dependencies, as rosdep keys where they exist. -->
   <exec_depend>python3-torch</exec_depend>

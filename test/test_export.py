@@ -288,3 +288,33 @@ def test_export_cli_writes_a_loadable_folder(trained, tmp_path, capsys):
     assert main(["--checkpoint", str(trained[0]), "--format", "onnx", "--out", str(out)]) == 2  # not empty
     assert "not an empty folder" in capsys.readouterr().err
     assert main(["--checkpoint", str(tmp_path / "missing"), "--format", "onnx", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_node_starts_on_an_exported_backend_and_refuses_an_unknown_one(exported, ros_env, tmp_path):
+    """The grounder process: -p backend:=openvino with an exported folder starts (warm-up on that backend);
+    an unknown backend, or torch with an exported folder, exits 2 with the reason."""
+    import signal
+    import time
+
+    log_path = tmp_path / "node.log"
+    with open(log_path, "w") as log:
+        node = subprocess.Popen([sys.executable, "-m", "lidar_grounding_ros.node", "--ros-args", "-p",
+                                 f"model_path:={exported['openvino']}", "-p", "backend:=openvino", "-p",
+                                 "num_threads:=1"], cwd=REPO, env=ros_env, stdout=log, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while "warm-up prediction" not in log_path.read_text() and node.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.5)
+        text = log_path.read_text()
+        assert "warm-up prediction" in text, text[-3000:]
+        assert "on openvino" in text and "CPU f32" in text, text[-3000:]
+    finally:
+        os.killpg(node.pid, signal.SIGINT)
+        node.wait(timeout=30)
+    folder = f"model_path:={exported['onnx']}"
+    for args, expected in ((["-p", folder, "-p", "backend:=tensorrt"], "backend must be one of"),
+                           (["-p", folder], "is an exported folder")):
+        done = subprocess.run([sys.executable, "-m", "lidar_grounding_ros.node", "--ros-args", *args], cwd=REPO,
+                              env=ros_env, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 2 and expected in done.stderr, done.stdout + done.stderr

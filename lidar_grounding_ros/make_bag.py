@@ -37,6 +37,20 @@ log = logging.getLogger("lidar_grounding_ros.make_bag")
 GROUND_TRUTH_COLOR = (1.0, 0.85, 0.0, 0.5)  # translucent yellow, as the offline visualiser's GT
 
 
+def message_writer(writer, store, summary: dict):
+    """``write(topic, msgtype, msg, stamp_ns)`` into an open bag: one connection per topic, messages counted per
+    topic in ``summary["messages"]``."""
+    connections = {}
+
+    def write(topic, msgtype, msg, stamp_ns):
+        if topic not in connections:
+            connections[topic] = writer.add_connection(topic, msgtype, typestore=store)
+        writer.write(connections[topic], stamp_ns, store.serialize_cdr(msg, msgtype))
+        summary["messages"][topic] = summary["messages"].get(topic, 0) + 1
+
+    return write
+
+
 def static_lidar_to_camera(nusc, lidar_token: str, cam_token: str) -> np.ndarray:
     """LiDAR -> ego -> camera from the two calibrated_sensor records (no ego motion between them)."""
     from nuscenes.utils.geometry_utils import transform_matrix
@@ -79,13 +93,7 @@ def make_bag(dataroot, commands, out, version=None, limit=None, storage="mcap", 
     store, types = messages.typestore(), messages.rosbags_types()
     summary = {"commands": count, "messages": {}, "dropped_commands": dataset.dropped}
     with bags.open_writer(Path(out), storage) as writer:
-        connections = {}
-
-        def write(topic, msgtype, msg, stamp_ns):
-            if topic not in connections:
-                connections[topic] = writer.add_connection(topic, msgtype, typestore=store)
-            writer.write(connections[topic], stamp_ns, store.serialize_cdr(msg, msgtype))
-            summary["messages"][topic] = summary["messages"].get(topic, 0) + 1
+        write = message_writer(writer, store, summary)
 
         first_sample = dataset[0]
         start = int(first_sample.timestamp) * 1000
@@ -152,13 +160,7 @@ def make_scene_bag(dataroot, commands, out, version=None, limit=None, storage="m
         return sd, pose_matrix(calibration["translation"], calibration["rotation"])
 
     with bags.open_writer(Path(out), storage) as writer:
-        connections = {}
-
-        def write(topic, msgtype, msg, stamp_ns):
-            if topic not in connections:
-                connections[topic] = writer.add_connection(topic, msgtype, typestore=store)
-            writer.write(connections[topic], stamp_ns, store.serialize_cdr(msg, msgtype))
-            summary["messages"][topic] = summary["messages"].get(topic, 0) + 1
+        write = message_writer(writer, store, summary)
 
         first = dataset.keyframe(0)
         start = int(first.timestamp) * 1000

@@ -8,7 +8,8 @@ distractor. A program is emitted only when it resolves to exactly one object, de
 
 The generator picks, for a target, an *irreducible* program: one that identifies it and stops doing
 so when any one attribute is dropped, so the ``tags`` say what a command *needs* (colour only when
-the same class in another colour is in view). It then words it with one of many templates.
+the same class in another colour is in view). It then words it with one of many templates
+(``training.sim.wording``).
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from typing import Optional
 import numpy as np
 
 from training.classes import to_super_class
+from training.sim.wording import word
 
 TAGS = ("class", "color", "side", "ordinal", "relation", "size", "far")
 FAR_M = 30.0                        # the ``far`` tag: the referred object is more than 30 m away
@@ -342,129 +344,6 @@ def find_program(target: ObjectView, objects: list[ObjectView], rng: np.random.G
         return None
     weights = np.array([_COST_DECAY ** p.cost * np.prod([_PREFERENCE[k] for k in combo]) for p, combo in irreducible])
     return irreducible[int(rng.choice(len(irreducible), p=weights / weights.sum()))][0]
-
-
-# ------------------------------------------------------------------------------------------------
-# Wording
-# ------------------------------------------------------------------------------------------------
-
-NOUN_WORDS = {
-    "car": ["car", "car", "car", "sedan", "auto", "hatchback"],
-    "vehicle": ["vehicle"],
-    "truck": ["truck", "truck", "lorry", "delivery truck", "van"],
-    "bus": ["bus", "bus", "city bus", "coach"],
-    "trailer": ["trailer", "semi trailer", "cargo trailer"],
-    "construction_vehicle": ["construction vehicle", "excavator", "digger", "construction machine"],
-    "motorcycle": ["motorcycle", "motorbike", "scooter", "motorcycle"],
-    "bicycle": ["bicycle", "bike", "bicycle", "push bike"],
-    "pedestrian": ["pedestrian", "person", "guy", "man", "woman", "lady", "pedestrian"],
-    "child": ["child", "kid", "little kid"],
-    "worker": ["construction worker", "worker", "road worker"],
-    "cone": ["cone", "traffic cone", "pylon"],
-    "barrier": ["barrier", "roadblock", "barricade"],
-}
-PEOPLE = {"pedestrian", "child", "worker"}
-SIDE_WORDS = {
-    "left": ["on the left", "on the left side", "to the left", "on your left", "on our left",
-             "on the left-hand side", "at the left"],
-    "right": ["on the right", "on the right side", "to the right", "on your right", "on our right",
-              "on the right-hand side", "at the right"],
-    "ahead": ["in front of us", "ahead of us", "right in front of us", "straight ahead", "just ahead"],
-}
-FAR_WORDS = ["far ahead", "in the distance", "far away", "way up ahead", "further down the road"]
-ORDINAL_WORDS = {1: ["closest", "nearest", "first"], 2: ["second", "second closest"], 3: ["third"]}
-SIZE_WORDS = {"big": ["big", "large", "bigger", "huge"], "small": ["small", "little", "smaller", "tiny"]}
-SIZE_WORDS_PEOPLE = {"big": ["tall", "taller", "big"], "small": ["little", "short", "small"]}
-RELATION_WORDS = {
-    "behind": ["behind {a}", "just behind {a}", "right behind {a}", "after {a}"],
-    "in_front_of": ["in front of {a}", "just in front of {a}", "between us and {a}", "before {a}"],
-    "next_to": ["next to {a}", "beside {a}", "alongside {a}", "right next to {a}"],
-    "near": ["near {a}", "close to {a}", "by {a}", "near to {a}"],
-}
-CLOTHING = ["in {c}", "in the {c} shirt", "wearing {c}", "in the {c} jacket", "dressed in {c}", "with the {c} top"]
-
-TEMPLATES = {
-    "vehicle": [
-        "park behind {np}", "pull up behind {np}", "park next to {np}", "stop next to {np}", "follow {np}",
-        "keep following {np}", "overtake {np}", "pass {np}", "let {np} pass", "let {np} go first",
-        "stay behind {np}", "switch lanes and get behind {np}", "drop me off next to {np}", "stop right behind {np}",
-        "yield to {np}", "watch out for {np}", "turn after {np} has passed", "pull over near {np}",
-        "go around {np}", "keep a safe distance from {np}", "my friend is in {np}, pull up next to it",
-        "park in the spot after {np}", "honk at {np}", "slow down, {np} is braking", "get closer to {np}",
-        "don't hit {np}", "pull in front of {np}", "wait until {np} has moved", "stop behind {np} and wait",
-        "that is my uncle in {np}. stop next to it", "drive past {np} slowly", "change lanes to avoid {np}",
-    ],
-    "person": [
-        "pick up {np}", "stop next to {np}", "pull over next to {np}", "wait for {np} to cross",
-        "let {np} cross first", "watch out for {np}", "slow down for {np}", "drop me off near {np}",
-        "follow {np}", "give {np} a ride", "stop, {np} wants to cross", "{np} is my friend, pick them up",
-        "honk at {np}", "park near {np}", "be careful, {np} is close to the road", "stop so {np} can get in",
-        "wave at {np}", "let {np} get in the car", "drive slowly past {np}", "pull up beside {np}",
-    ],
-    "cycle": [
-        "pass {np} carefully", "let {np} go first", "follow {np}", "watch out for {np}", "slow down for {np}",
-        "keep your distance from {np}", "overtake {np} when it is safe", "stop behind {np}", "park next to {np}",
-        "give {np} some room", "don't hit {np}", "stay behind {np}", "wait for {np} to pass",
-    ],
-    "static": [
-        "avoid {np}", "drive around {np}", "go around {np}", "park next to {np}", "stop before {np}",
-        "don't hit {np}", "pull over after {np}", "stop in front of {np}", "steer clear of {np}",
-        "park right behind {np}", "slow down near {np}", "mind {np}", "stop next to {np}",
-    ],
-}
-GROUP = {"car": "vehicle", "vehicle": "vehicle", "truck": "vehicle", "bus": "vehicle", "trailer": "vehicle",
-         "construction_vehicle": "vehicle", "pedestrian": "person", "child": "person", "worker": "person",
-         "motorcycle": "cycle", "bicycle": "cycle", "cone": "static", "barrier": "static"}
-# Openers that need an imperative ("can you" + "park behind ..."), and those that go with any sentence.
-REQUEST_PREFIXES = ["can you ", "could you please ", "i want you to ", "please ", "could you "]
-PREFIXES = ["", "", "", "", "", "hey, ", "okay, ", "now ", "alright, ", "ok ", "so, "]
-SUFFIXES = ["", "", "", ".", ".", " please.", " when it is safe.", " so i can get out.", " and wait for me.",
-            " i need to grab something.", " we are in a hurry.", " thanks!", " right now."]
-
-
-def _imperative(template: str) -> bool:
-    """Templates that start with a verb ("park behind {np}") can take "can you" in front."""
-    return not template.startswith(("{", "my ", "that ", "be ", "stop,", "slow down,")) and "," not in template
-
-
-def noun_phrase(p: Program, rng: np.random.Generator, determiner: Optional[str] = None) -> str:
-    pick = lambda xs: xs[int(rng.integers(len(xs)))]  # noqa: E731
-    noun = pick(NOUN_WORDS[p.noun])
-    pre = []
-    if p.ordinal is not None:
-        pre.append(pick(ORDINAL_WORDS[p.ordinal]))
-    if p.size is not None:
-        pre.append(pick(SIZE_WORDS_PEOPLE[p.size] if p.noun in PEOPLE else SIZE_WORDS[p.size]))
-    post = []
-    if p.colour is not None:
-        if p.noun in PEOPLE:
-            post.append(pick(CLOTHING).format(c=p.colour))
-        else:
-            pre.append(p.colour)
-    if p.side is not None:
-        post.append(pick(SIDE_WORDS[p.side]))
-    if p.far:
-        post.append(pick(FAR_WORDS))
-    if p.relation is not None:
-        kind, anchor = p.relation
-        post.append(pick(RELATION_WORDS[kind]).format(a=noun_phrase(anchor, rng, "the")))
-    if determiner is None:
-        determiner = "the" if (pre or post or rng.random() < 0.6) else pick(["that", "this", "the"])
-    return " ".join([determiner, *pre, noun, *post])
-
-
-def word(program: Program, rng: np.random.Generator) -> str:
-    """A Talk2Car-like command for the program: an action template, a noun phrase, some filler."""
-    pick = lambda xs: xs[int(rng.integers(len(xs)))]  # noqa: E731
-    template = pick(TEMPLATES[GROUP[program.noun]])
-    prefix = pick(REQUEST_PREFIXES) if _imperative(template) and rng.random() < 0.3 else pick(PREFIXES)
-    suffix = pick(SUFFIXES)
-    if "please" in prefix:
-        suffix = suffix.replace(" please.", ".")
-    text = prefix + template.format(np=noun_phrase(program, rng)) + suffix
-    if rng.random() < 0.25:
-        text = text[0].upper() + text[1:]
-    return text
 
 
 @dataclass

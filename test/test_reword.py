@@ -1,0 +1,56 @@
+"""The held-out wording: another grammar for the same programs (training.sim.wording, training.sim.reword)."""
+import json
+
+import numpy as np
+import pytest
+
+from training.sim.commands import Program
+from training.sim.reword import main, reword
+from training.sim.wording import HELDOUT, TRAIN, noun_phrase, word
+
+
+def _phrases(grammar):
+    """Every word list of a grammar as one set of strings."""
+    out = set()
+    for field in ("sides", "ordinals", "sizes", "sizes_people", "relations", "templates", "nouns"):
+        for values in getattr(grammar, field).values():
+            out |= set(values)
+    return out | set(grammar.far) | set(grammar.clothing) | set(grammar.vehicle_colour or [])
+
+
+def test_heldout_grammar_shares_no_phrase_with_training():
+    assert not _phrases(TRAIN) & _phrases(HELDOUT)
+    assert set(TRAIN.nouns) == set(HELDOUT.nouns) and set(TRAIN.templates) == set(HELDOUT.templates)
+
+
+def test_heldout_words_keep_the_program_and_put_the_relation_last():
+    rng = np.random.default_rng(0)
+    anchor = Program("bus", colour="red")
+    program = Program("car", colour="white", side="left", ordinal=2, relation=("behind", anchor))
+    for _ in range(50):
+        phrase = noun_phrase(program, rng, HELDOUT)
+        assert "white" in phrase and "red" in phrase and "second" in phrase
+        target, _, anchor_part = phrase.partition(" behind ") if " behind " in phrase else \
+            phrase.partition(" following ") if " following " in phrase else phrase.partition(" of the ")
+        assert "white" in target and "red" in anchor_part  # the target's colour never moves past the anchor
+        assert any(n in target for n in HELDOUT.nouns["car"]) and any(n in anchor_part for n in HELDOUT.nouns["bus"])
+    text = word(program, rng, HELDOUT)
+    assert text != word(program, np.random.default_rng(0), TRAIN)
+
+
+def test_reword_cli_keeps_tokens_and_targets(sim_dataroot, tmp_path):
+    from training.data.builder import build_dataset
+
+    out = tmp_path / "val_heldout.json"
+    assert main(["--dataroot", str(sim_dataroot), "--split", "val", "--out", str(out)]) == 0
+    original = json.loads((sim_dataroot / "talk2car" / "val_commands.json").read_text())["commands"]
+    reworded = json.loads(out.read_text())["commands"]
+    assert [r["command_token"] for r in reworded] == [r["command_token"] for r in original]
+    assert all(a["command"] != b["command"] for a, b in zip(original, reworded))
+    for a, b in zip(original, reworded):
+        assert {k: v for k, v in a.items() if k != "command"} == {k: v for k, v in b.items() if k != "command"}
+    dataset = build_dataset({"data": {"dataroot": str(sim_dataroot)}}, "val", commands=str(out))
+    assert [c.command for c in dataset.commands] == [r["command"] for r in reworded]
+    assert main(["--dataroot", str(tmp_path), "--out", str(tmp_path / "x.json")]) == 2  # not a simulated dataroot
+    with pytest.raises(ValueError, match="no program in the sidecar"):
+        reword({"commands": [{"command_token": "nope", "command": "x"}]}, {})

@@ -1,0 +1,81 @@
+"""python -m training.sim.reword --dataroot D --split val --out F.json: the same commands in held-out words.
+
+Reads a simulated dataroot's command file and the referring program behind every command (``sim/meta.json``)
+and words each program again with another grammar (``training.sim.wording.HELDOUT`` by default: templates,
+synonyms and word order that training never sees). Tokens, targets, boxes and tags are unchanged, so
+
+    python -m training.evaluate --checkpoint RUN/model --dataroot D --split val --commands F.json
+
+scores the same model on the same targets in words it has not seen, beside its score on the original wording.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from training.sim.commands import Program
+from training.sim.wording import GRAMMARS, word
+
+log = logging.getLogger("training.sim.reword")
+
+
+def reword(commands: dict, programs: dict, grammar: str = "heldout", seed: int = 0) -> dict:
+    """A copy of a Talk2Car command file (``{"commands": [...], ...}``) with every ``command`` text re-worded from
+    its program (``programs``: command token -> ``{"program": Program.to_dict()}``, the sidecar's ``commands``)."""
+    if grammar not in GRAMMARS:
+        raise ValueError(f"unknown grammar {grammar!r}; known: {sorted(GRAMMARS)}")
+    rows = commands.get("commands") if isinstance(commands, dict) else None
+    if not isinstance(rows, list):
+        raise ValueError("not a Talk2Car command file: no 'commands' list")
+    missing = [r.get("command_token") for r in rows if r.get("command_token") not in programs]
+    if missing:
+        raise ValueError(f"{len(missing)} of {len(rows)} commands have no program in the sidecar (first: "
+                         f"{missing[0]}); reword needs a simulated dataroot's sim/meta.json")
+    rng = np.random.default_rng(seed)
+    out = copy.deepcopy(commands)
+    for row in out["commands"]:
+        row["command"] = word(Program.from_dict(programs[row["command_token"]]["program"]), rng, GRAMMARS[grammar])
+    return out
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m training.sim.reword", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--dataroot", required=True, type=Path, help="a dataroot written by python -m training.sim")
+    p.add_argument("--split", default="val", help="command split: DATAROOT/talk2car/SPLIT_commands.json")
+    p.add_argument("--grammar", default="heldout", choices=sorted(GRAMMARS), help="the wording to use")
+    p.add_argument("--seed", type=int, default=0, help="seed of the word choices")
+    p.add_argument("--out", required=True, type=Path, help="command file to write (Talk2Car format)")
+    return p.parse_args(argv)
+
+
+def _main(argv=None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    source = args.dataroot / "talk2car" / f"{args.split}_commands.json"
+    sidecar = args.dataroot / "sim" / "meta.json"
+    for path in (source, sidecar):
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} not found: --dataroot must be a simulated dataroot")
+    out = reword(json.loads(source.read_text()), json.loads(sidecar.read_text())["commands"], args.grammar,
+                 args.seed)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out, indent=1))
+    log.info("wrote %s: %d commands of %s in the %s wording", args.out, len(out["commands"]), source, args.grammar)
+    return 0
+
+
+def main(argv=None) -> int:
+    from training.cli import run_main
+
+    return run_main(_main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

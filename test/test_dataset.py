@@ -206,6 +206,26 @@ def test_augmentation_moves_points_and_box_together(val_set):
     assert np.linalg.det(wild.aug[:3, :3]) < 0  # the mirror is in the recorded matrix
 
 
+@pytest.mark.parametrize("text, mirrored", [
+    ("park behind the red car on the left", "park behind the red car on the right"),
+    ("stop right behind the bus to our right right now", "stop right behind the bus to our left right now"),
+    ("the truck on the left-hand side, turn right after it", "the truck on the right-hand side, turn right after it"),
+    ("Tail the moped left of us", "Tail the moped right of us"),
+    ("the car right next to the cone", "the car right next to the cone"),
+])
+def test_left_right_mirror_rewrites_the_side_words(text, mirrored):
+    from training.data.augment import mirror_sides
+
+    assert mirror_sides(text) == mirrored and mirror_sides(mirrored) == text
+    sample = GroundingSample(command_token="t", command=text, points=np.zeros((4, 5), np.float32),
+                             box=np.array([-5.0, 10.0, 0.0, 2.0, 4.0, 1.5, 0.3], np.float32), category="car")
+    rng = np.random.default_rng(0)
+    flipped = GlobalScaleTranslate(scale_range=(1.0, 1.0), translate_std=(0, 0, 0), flip_x_prob=1.0)(sample, rng)
+    assert flipped.command == mirrored and flipped.box[0] == pytest.approx(5.0)  # the car moved to the right too
+    kept = GlobalScaleTranslate(rotation_range=(-0.5, 0.5))(sample, rng)
+    assert kept.command == text
+
+
 def test_augment_hook_and_seed(sim_dataroot, val_file, nusc):
     aug = GlobalScaleTranslate()
     a = Talk2CarDataset(sim_dataroot, val_file, nusc=nusc, augment=aug, seed=7)

@@ -181,6 +181,12 @@ def test_load_group_moves_every_box_with_the_clouds_augmentation(sim_dataroot):
         np.testing.assert_allclose(s.box[3:6], raw[3:6] * scale, rtol=1e-5)
     batch = collate_grouped([samples])
     assert len(batch["points"]) == 1 and batch["cloud_index"].tolist() == [0] * len(group)
+    # a left/right mirror rewrites the side words of every command of the cloud, not only the first
+    from training.data.augment import mirror_sides
+
+    cfg["data"]["augment"]["flip_x_prob"] = 1.0
+    mirrored = load_group(build_dataset(cfg, "train", augment=True), group)
+    assert [s.command for s in mirrored] == [mirror_sides(dataset.commands[i].command) for i in group]
 
 
 def test_gbd_grouped_batch_gives_the_per_command_outputs():

@@ -5,6 +5,7 @@ An augmentation is a callable ``(sample, rng) -> sample``; the loader runs it la
 """
 from __future__ import annotations
 
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -19,9 +20,10 @@ class GlobalScaleTranslate:
 
     Points and the GT box move together (centre scaled and translated, size scaled, yaw kept); the
     4x4 applied is composed into ``sample.aug`` so the image branch can undo it. Optional mirror
-    flips and a global rotation (off by default) are recorded in the same matrix. A mirror flip
-    swaps left and right, which contradicts commands such as "the car on the right": keep it off
-    for grounding unless the commands are rewritten too.
+    flips and a global rotation (off by default) are recorded in the same matrix. The left/right
+    mirror (``flip_x_prob``: x -> -x, x being lateral in LIDAR_TOP) also rewrites the command's side
+    phrases (:func:`mirror_sides`), so the scene and its words agree; the front/back mirror
+    (``flip_y_prob``) is for detectors (it turns the scene away from the camera).
     """
 
     def __init__(self, scale_range=(0.95, 1.05), translate_std=(0.2, 0.2, 0.2), rotation_range=(0.0, 0.0),
@@ -64,7 +66,8 @@ class GlobalScaleTranslate:
         box = None if sample.box is None else move_boxes(sample.box[None], matrix, scale)[0]
         all_boxes = None if sample.all_boxes is None else move_boxes(sample.all_boxes, matrix, scale).astype(
             np.float32)
-        return replace(sample, points=points, box=box, aug=matrix @ sample.aug, all_boxes=all_boxes)
+        command = mirror_sides(sample.command) if swaps_sides(matrix) else sample.command
+        return replace(sample, points=points, box=box, aug=matrix @ sample.aug, all_boxes=all_boxes, command=command)
 
 
 def move_boxes(boxes: np.ndarray, matrix: np.ndarray, scale: float) -> np.ndarray:
@@ -73,3 +76,29 @@ def move_boxes(boxes: np.ndarray, matrix: np.ndarray, scale: float) -> np.ndarra
     heading = np.stack([np.cos(boxes[:, 6]), np.sin(boxes[:, 6]), np.zeros(len(boxes))], axis=1) @ matrix[:3, :3].T
     return np.concatenate([boxes[:, :3] @ matrix[:3, :3].T + matrix[:3, 3], boxes[:, 3:6] * scale,
                            np.arctan2(heading[:, 1], heading[:, 0])[:, None]], axis=1)
+
+
+# "on the left", "to our right", "on the left-hand side", "left of us" ...: sides, not "right behind" / "right now"
+_SIDE_PHRASE = re.compile(r"\b((?:on|to|at|off to|over on) (?:the|your|our) )(left|right)(\b|-hand|hand)|"
+                          r"\b(left|right)( of us\b)")
+
+
+def swaps_sides(matrix: np.ndarray) -> bool:
+    """Whether a 4x4 augmentation puts what was on the left on the right: x (lateral) changed sign (the
+    rotations used stay well under 90 degrees)."""
+    return bool(matrix[0, 0] < 0)
+
+
+def mirror_sides(command: str) -> str:
+    """The command as said in the left/right mirror image of its scene: side phrases swapped ("the car on the
+    right" -> "the car on the left"), other uses of the words kept ("right behind", "right now", "turn right"
+    stays: it names no object's side)."""
+    def swap(m: re.Match) -> str:
+        if m.group(2) is not None:
+            return m.group(1) + _OTHER[m.group(2)] + m.group(3)
+        return _OTHER[m.group(4)] + m.group(5)
+
+    return _SIDE_PHRASE.sub(swap, command)
+
+
+_OTHER = {"left": "right", "right": "left"}

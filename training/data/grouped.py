@@ -15,7 +15,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from models.inputs import GroundingSample
-from training.data.augment import move_boxes
+from training.data.augment import mirror_sides, move_boxes, swaps_sides
 from training.data.nuscenes import Talk2CarDataset
 
 
@@ -57,6 +57,7 @@ def load_group(dataset: Talk2CarDataset, indices: Sequence[int]) -> list[Groundi
             raise ValueError(f"load_group: command {i} is on another keyframe than command {indices[0]}")
         command = dataset.commands[i]
         box = move_boxes(dataset.boxes[i][None], aug, scale)[0].astype(np.float32)
-        samples.append(replace(first, command_token=command.command_token, command=command.command, box=box,
+        text = mirror_sides(command.command) if swaps_sides(aug) else command.command
+        samples.append(replace(first, command_token=command.command_token, command=text, box=box,
                                category=dataset.categories[i], tags=list(command.tags)))
     return samples

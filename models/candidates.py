@@ -15,8 +15,8 @@ word-level cross-attention on object-centric features; this is the smallest form
   decoded by the same argmax (single shot, one box per command); cells outside the top K keep their logit.
   The score layer starts at zero, so training starts from plain MSSG.
 
-In training the referred object's centre cell replaces the last candidate when the detector has not ranked it
-into the top K, so the ranker learns from the first step, before the detector is any good.
+The target cell is not forced into the candidates in training: it would be the one candidate the detector did
+not rank, a cue that does not exist at test time (measured: 23.5 against 28.1 BEV AP@A without it).
 
 Keys (``model.candidates``): ``k`` (32), ``channels`` (64), ``layers`` (2), ``heads`` (4).
 """
@@ -63,14 +63,12 @@ class CandidateRanker(nn.Module):
         return objectness.topk(min(self.k, objectness.shape[1]), dim=1).indices
 
     def forward(self, heatmap: torch.Tensor, context: torch.Tensor, det_heatmap: torch.Tensor,
-                cloud_index: Optional[torch.Tensor], tokens: torch.Tensor, mask: torch.Tensor,
-                force_cells: Optional[torch.Tensor] = None) -> torch.Tensor:
+                cloud_index: Optional[torch.Tensor], tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """``heatmap`` (commands, 1, H, W) + each candidate's score at its cell.
 
         ``context`` (clouds, C, H, W) and ``det_heatmap`` (clouds, 10, H, W) are per cloud, ``cloud_index``
         (commands,) maps each command to its cloud (None: one command per cloud); ``tokens`` (commands, T, C_t)
-        and ``mask`` (commands, T) are the command's token features; ``force_cells`` (commands,) flat cells to
-        include (training: the target's centre cell, -1 for none)."""
+        and ``mask`` (commands, T) are the command's token features."""
         clouds, _, h, w = context.shape
         cells = self.select(det_heatmap)  # (clouds, K)
         coords = bev_coordinates(*self.grid, (h, w)).to(context).flatten(1)  # (3, H*W)
@@ -79,8 +77,6 @@ class CandidateRanker(nn.Module):
         if cloud_index is None:
             cloud_index = torch.arange(clouds, device=context.device)
         cells = cells[cloud_index]  # (commands, K)
-        if force_cells is not None:
-            cells = _force_in(cells, force_cells.to(cells.device))
         feats = per_cloud[cloud_index].gather(2, cells[:, None, :].expand(-1, per_cloud.shape[1], -1))
         feats = feats.transpose(1, 2)  # (commands, K, C + 10 + 3)
         x = self.candidate_in(feats[..., :-3]) + self.position_in(feats[..., -3:] * POSITION_SCALE)
@@ -90,13 +86,6 @@ class CandidateRanker(nn.Module):
             x = layer(x, memory, memory_key_padding_mask=padding)
         scores = self.score(self.norm(x)).squeeze(-1).to(heatmap.dtype)  # (commands, K)
         return heatmap.flatten(1).scatter_add(1, cells, scores).view_as(heatmap)
-
-
-def _force_in(cells: torch.Tensor, force: torch.Tensor) -> torch.Tensor:
-    """Put ``force[i]`` (>= 0) into row i of ``cells`` (commands, K) in place of its last entry if absent."""
-    absent = (force >= 0) & ~(cells == force[:, None]).any(dim=1)
-    last = torch.where(absent, force, cells[:, -1])
-    return torch.cat([cells[:, :-1], last[:, None]], dim=1)
 
 
 def build_candidates(cfg: Optional[dict], context_channels: int, text_channels: int,

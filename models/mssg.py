@@ -106,12 +106,8 @@ class MSSG(nn.Module):
             outputs = self.head(self.wsa(self.fusion(per_cmd, text.pooled)))
             context = self.fusion.project(bev_maps) if self.candidates is not None else None
         if self.candidates is not None:
-            force = None
-            if self.training and batch.get("gt_boxes") is not None:
-                target = self.coder.encode(batch["gt_boxes"].to(context.device), context.shape[-2:])
-                force = torch.where(target["valid"], target["index"], -1)
             outputs["heatmap"] = self.candidates(outputs["heatmap"], context, aux[AuxDetection.PREFIX + "heatmap"],
-                                                 cloud_index, text.tokens, text.mask, force)
+                                                 cloud_index, text.tokens, text.mask)
         if not self.training:
             aux = {}
         if self.attributes is not None:

@@ -5,7 +5,7 @@ import pytest
 import torch
 from test_grouped import clouds, config
 
-from models.candidates import CandidateRanker, _force_in
+from models.candidates import CandidateRanker
 from models.inputs import collate, collate_grouped
 from training.checkpoint import build_model
 
@@ -41,7 +41,7 @@ def test_candidates_start_from_plain_mssg_and_group_like_flat_batches(late):
     assert ((moved > 2.9).sum(dim=1) == CANDIDATES["k"]).all()  # exactly K cells per command got the score
 
 
-def test_candidates_train_with_the_target_cell_among_them_and_need_aux_detection():
+def test_candidates_train_and_need_aux_detection():
     torch.manual_seed(0)
     model = build_model(candidate_config(late=True)).train()
     batch = collate_grouped(clouds())
@@ -49,9 +49,6 @@ def test_candidates_train_with_the_target_cell_among_them_and_need_aux_detection
     losses["loss"].backward()
     assert all(p.grad is not None for p in model.candidates.parameters())
     assert model.candidates.score.weight.grad.abs().sum() > 0
-    cells = torch.tensor([[4, 7, 9], [1, 2, 3], [5, 6, 8]])
-    forced = _force_in(cells, torch.tensor([7, 0, -1]))
-    assert forced.tolist() == [[4, 7, 9], [1, 2, 0], [5, 6, 8]]  # present: kept; absent: replaces the last
     cfg = candidate_config(late=True)
     del cfg["model"]["aux_detection"]
     with pytest.raises(ValueError, match="model.candidates needs model.aux_detection"):

@@ -80,9 +80,6 @@ def exportable(config: dict) -> None:
     if model.get("image_encoder") is not None or model.get("attributes") is not None:
         raise ExportError("MSSG + Img (model.image_encoder / model.attributes) is not exported yet: the image "
                           "branch and its pseudo-cube lifting run only with backend torch")
-    if model.get("candidates") is not None:
-        raise ExportError("model.candidates (the candidate ranker) is not exported yet: its top-K and transformer "
-                          "over the detector's cells run only with backend torch")
     if model.get("aux_detection") is not None:
         pass  # train-only head, never run by predict: exported without it
     text = (model.get("text_encoder") or {}).get("type")

@@ -29,9 +29,7 @@ every command of a keyframe; an ungrouped batch is the same with one command per
 With ``model.aux_detection: {weight: w}`` (needs ``data.all_boxes: true``; ``models.detector.AuxDetection``) a
 10-class CenterPoint head on the per-cloud BEV maps is trained on every annotated object in train mode
 (``det_*`` outputs, ``aux_*`` loss parts, ``loss += w * aux_loss``): recognition supervised on the context objects,
-not only the referred one. It is never run by ``predict``, unless the model has ``model.candidates``
-(``models.candidates``: needs ``aux_detection``): the detector's top-K cells per cloud are then re-scored per
-command by a small transformer over the candidates and the command's tokens, the scores added to the heatmap.
+not only the referred one. It is never run by ``predict``.
 """
 from __future__ import annotations
 
@@ -41,7 +39,6 @@ import torch
 from torch import nn
 
 from models.attributes import AttributeGrounding, build_attributes
-from models.candidates import CandidateRanker, build_candidates
 from models.detector import AuxDetection
 from models.fusion import build_fusion
 from models.heads import CenterGridCoder, build_head
@@ -57,7 +54,7 @@ class MSSG(nn.Module):
     def __init__(self, point_encoder: nn.Module, bev_backbone: nn.Module, text_encoder: nn.Module, fusion: nn.Module,
                  wsa: nn.Module, head: nn.Module, coder: CenterGridCoder, criterion: Optional[nn.Module] = None,
                  image_branch: Optional[ImageBEVBranch] = None, attributes: Optional[AttributeGrounding] = None,
-                 aux_detection: Optional[AuxDetection] = None, candidates: Optional[CandidateRanker] = None):
+                 aux_detection: Optional[AuxDetection] = None):
         super().__init__()
         self.point_encoder = point_encoder
         self.bev_backbone = bev_backbone
@@ -69,7 +66,6 @@ class MSSG(nn.Module):
         self.image_branch = image_branch
         self.attributes = attributes
         self.aux_detection = aux_detection
-        self.candidates = candidates
         self.criterion = criterion
 
     @property
@@ -96,7 +92,7 @@ class MSSG(nn.Module):
         if self.image_branch is not None:
             bev_maps.append(self.image_branch(batch, bev_maps[0]))
         aux = {}
-        if self.aux_detection is not None and (self.training or self.candidates is not None):
+        if self.aux_detection is not None and self.training:
             aux = self.aux_detection(torch.cat(bev_maps, dim=1))
         per_cmd = [per_command(m, cloud_index) for m in bev_maps]
         if self.fusion.late:  # the WSA context runs once per cloud, the language multiplies in after it
@@ -104,12 +100,6 @@ class MSSG(nn.Module):
             outputs = self.head(self.fusion.modulate(per_command(context, cloud_index), text.pooled))
         else:  # the paper: fusion, then WSA on the language-conditioned map, per command
             outputs = self.head(self.wsa(self.fusion(per_cmd, text.pooled)))
-            context = self.fusion.project(bev_maps) if self.candidates is not None else None
-        if self.candidates is not None:
-            outputs["heatmap"] = self.candidates(outputs["heatmap"], context, aux[AuxDetection.PREFIX + "heatmap"],
-                                                 cloud_index, text.tokens, text.mask)
-        if not self.training:
-            aux = {}
         if self.attributes is not None:
             attributes = self.attributes(per_cmd[-1], text.tokens, text.mask)
             outputs["heatmap"] = outputs["heatmap"] + attributes.pop("attr_score").to(outputs["heatmap"].dtype)
@@ -170,10 +160,5 @@ def build_mssg(model_cfg: dict, tokenizer, bert: Optional[nn.Module] = None,
     if model_cfg.get("aux_detection") is not None:
         aux_detection = call_with_config(AuxDetection, "model.aux_detection", sum(bev_channels),
                                          model_cfg.get("head", {}), **model_cfg["aux_detection"])
-    if model_cfg.get("candidates") is not None and aux_detection is None:
-        raise ValueError("model.candidates needs model.aux_detection (its head proposes the candidate cells; "
-                         "set data.all_boxes: true to train it)")
-    candidates = build_candidates(model_cfg.get("candidates"), fusion.out_channels, text_encoder.out_channels,
-                                  (coder.origin, coder.cell_size))
     return MSSG(point_encoder, bev_backbone, text_encoder, fusion, wsa, head, coder, criterion, image_branch,
-                attributes, aux_detection, candidates)
+                attributes, aux_detection)

@@ -275,9 +275,6 @@ def test_voxelnet_gbd_and_image_checkpoints_are_refused_with_the_reason(tmp_path
     gru["model"]["text_encoder"] = {"type": "gru"}
     with pytest.raises(ExportError, match="Bi-GRU"):
         exportable(gru)
-    ranked = load_config("mssg_late_sim.yaml", ["model.aux_detection.weight=1.0", "model.candidates.k=32"])
-    with pytest.raises(ExportError, match="candidate ranker"):
-        exportable(ranked)
     with pytest.raises(Exception, match="exported folder"):
         load_backend(tmp_path / "nothing-here", "onnxruntime")
 

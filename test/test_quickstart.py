@@ -109,9 +109,13 @@ def test_budget_sets_the_schedule_from_the_measured_rate_and_max_steps_reproduce
     assert f"--max-steps {plan['steps']}" in printed and "GFLOP/s" in printed
     assert quickstart.budget_steps(2.0, 600.0, 100.0) == int((600 * (1 - quickstart.EVAL_RESERVE) - 100) * 2.0)
     assert quickstart.budget_steps(2.0, 60.0, 100.0) == quickstart.MIN_STEPS
+    simulate = next(c for c in commands if "training.sim" in c)
+    assert simulate[simulate.index("--train") + 1] == str(quickstart.DEFAULT_TRAIN_COMMANDS)
     commands.clear()
-    assert quickstart.main(["--out", str(tmp_path / "b"), "--max-steps", "77"]) == 0
+    assert quickstart.main(["--out", str(tmp_path / "b"), "--max-steps", "77", "--train-commands", "500"]) == 0
     assert "train.steps=77" in next(c for c in commands if "training.train" in c)
+    simulate = next(c for c in commands if "training.sim" in c)
+    assert simulate[simulate.index("--train") + 1] == "500"
 
 
 def test_calibration_measures_training_steps_per_second(sim_dataroot, tmp_path):

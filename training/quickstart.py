@@ -3,7 +3,8 @@
     python -m training.quickstart --out runs/quickstart
 
 Steps (each skipped when its output already exists, so a rerun resumes):
-1. `python -m training.sim --out OUT/sim` (the embedded nuScenes-format dataroot),
+1. `python -m training.sim --out OUT/sim --train 8000` (the embedded nuScenes-format dataroot, 4x the simulator's
+   default scenes),
 2. `python -m training.train --config mssg_late_sim.yaml --out OUT/mssg --set train.steps=N`: the same wall time on
    every machine. A short calibration run measures this machine's steps/s, and N fills what is left of
    `--budget-minutes` after simulating and before evaluating; N is printed, and `--max-steps N` reproduces the
@@ -30,6 +31,9 @@ from pathlib import Path
 log = logging.getLogger("training.quickstart")
 # The whole quick start (install excluded) within 15 minutes: 14 leave a margin for process start-ups.
 DEFAULT_BUDGET_MINUTES = 14.0
+# 4x the simulator's default scenes: at the same 928 steps, +4.2 ± 1.1 BEV AP@A on a 2,000-command dev dataroot
+# of another seed (31.4 against 27.2; the README's "Accuracy per CPU-second")
+DEFAULT_TRAIN_COMMANDS = 8000
 CALIBRATION_STEPS = (10, 30)     # steps/s measured between these two logged steps of a throwaway run
 EVAL_RESERVE = 0.12              # share of the budget kept for evaluation (plain + shuffled), gallery and table
 MIN_STEPS = 50
@@ -131,6 +135,9 @@ def _main(argv=None) -> int:
     p.add_argument("--config", default="mssg_late_sim.yaml",
                    help="training config (mssg_late_sim: the most accurate per CPU-second; mssg_sim: the paper's order)")
     p.add_argument("--seed", type=int, default=0, help="simulator seed")
+    p.add_argument("--train-commands", type=int, default=DEFAULT_TRAIN_COMMANDS,
+                   help="train commands to simulate (python -m training.sim --train): more scenes generalise better "
+                        "to unseen ones at the same step count, and simulating costs less than the steps it displaces")
     p.add_argument("--set", dest="overrides", action="append", default=[], help="training config overrides")
     p.add_argument("--budget-minutes", type=float, default=DEFAULT_BUDGET_MINUTES,
                    help="wall-clock budget of the whole job (simulate, calibrate, train, evaluate): the training "
@@ -150,15 +157,16 @@ def _main(argv=None) -> int:
     py = sys.executable
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    if args.budget_minutes <= 0 or (args.max_steps is not None and args.max_steps < 1):
-        raise ValueError("--budget-minutes must be > 0 and --max-steps >= 1")
+    if args.budget_minutes <= 0 or (args.max_steps is not None and args.max_steps < 1) or args.train_commands < 1:
+        raise ValueError("--budget-minutes must be > 0, --max-steps and --train-commands >= 1")
     from training.machine import matmul_gflops
 
     started = time.time()
     gflops = matmul_gflops()
     sim, run = out / "sim", out / "mssg"
     timings = {}
-    timings["simulate"] = run_step("simulate", [py, "-m", "training.sim", "--out", str(sim), "--seed", str(args.seed)],
+    timings["simulate"] = run_step("simulate", [py, "-m", "training.sim", "--out", str(sim), "--seed", str(args.seed),
+                                                "--train", str(args.train_commands)],
                                    done=sim / "talk2car" / "val_commands.json")
     train_cmd = [py, "-m", "training.train", "--config", args.config, "--out", str(run), "--dataroot", str(sim)]
     for item in args.overrides:

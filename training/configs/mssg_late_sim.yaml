@@ -1,12 +1,19 @@
-# MSSG on the embedded default, arranged for accuracy per CPU-second (issue 14): the WSA context blocks run on
-# the point BEV before the text product (model.fusion.late), so with grouped batches (train.group_by_keyframe)
-# a step grounds every command of 2 keyframes for about the cost of one. Measured on embedded val (seed 0,
-# 1 thread): 31.8 BEV AP@A after 928 steps / 8,000 commands / 376 CPU s, against 25.3 for mssg_sim after
-# 1,000 steps / 4,000 commands / 492 CPU s. mssg_sim.yaml is the paper's order.
+# MSSG on the embedded default, arranged for accuracy per CPU-second (issue 14), the main job's config:
+# - model.fusion.late: the WSA context blocks run on the point BEV before the text product, so with grouped batches
+#   (train.group_by_keyframe) a step grounds every command of 2 keyframes for about the cost of one;
+# - model.aux_detection: the detector's 10-class head on the same BEV, trained on every annotated object of the
+#   keyframe (recognition, the main source of wrong boxes), 4 % more CPU per step.
+# Measured at 928 steps on a 2,000-command dev dataroot of another seed (BEV AP@A): late fusion alone 26.4 on the
+# default 2,000 train commands; with the aux head and 4x the scenes (the quick start simulates --train 8000) 31.4,
+# +3.9 ± 1.0 over the same without the aux head. mssg_sim.yaml is the paper's order (no aux head).
 _base_: mssg_sim.yaml
+data:
+  all_boxes: true       # every annotated object of the keyframe, for model.aux_detection
 model:
   fusion:
     late: true
+  aux_detection:
+    weight: 1.0
 train:
   group_by_keyframe: true
   batch_size: 2         # keyframes per step, each with all its commands (~4.3 on the default dataroot)

@@ -81,6 +81,7 @@ def move_boxes(boxes: np.ndarray, matrix: np.ndarray, scale: float) -> np.ndarra
 # "on the left", "to our right", "on the left-hand side", "left of us" ...: sides, not "right behind" / "right now"
 _SIDE_PHRASE = re.compile(r"\b((?:on|to|at|off to|over on) (?:the|your|our) )(left|right)(\b|-hand|hand)|"
                           r"\b(left|right)( of us\b)")
+_OTHER = {"left": "right", "right": "left"}
 
 
 def swaps_sides(matrix: np.ndarray) -> bool:
@@ -99,6 +100,3 @@ def mirror_sides(command: str) -> str:
         return _OTHER[m.group(4)] + m.group(5)
 
     return _SIDE_PHRASE.sub(swap, command)
-
-
-_OTHER = {"left": "right", "right": "left"}

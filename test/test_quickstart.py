@@ -16,7 +16,7 @@ def test_language_line_reports_the_kept_share_of_bev_ap():
     plain, shuffled = _result(False), _result(True)
     assert plain["bev_ap"]["A"] == 100.0 and shuffled["bev_ap"]["A"] == 25.0
     assert language_line(plain, shuffled) == ("Language ablation: with shuffled commands BEV AP@A falls from 100.0 "
-                                              "to 25.0 (25 % kept; the bar is <= 50 %).")
+                                              "to 25.0 (25 % kept; the bar is <= 25 %).")
     rows = tag_markdown(shuffled).splitlines()
     assert rows[2].startswith("| class | 4 | 25.0") and rows[3].startswith("| side | 3 | 0.0")
 

@@ -37,6 +37,7 @@ DEFAULT_TRAIN_COMMANDS = 8000
 CALIBRATION_STEPS = (10, 30)     # steps/s measured between these two logged steps of a throwaway run
 EVAL_RESERVE = 0.12              # share of the budget kept for evaluation (plain + shuffled), gallery and table
 MIN_STEPS = 50
+LANGUAGE_BAR = 0.25              # shuffled commands may keep at most this share of BEV AP@A
 
 
 def calibrate(py: str, config: str, overrides: list[str], dataroot: Path, folder: Path) -> float:
@@ -96,11 +97,12 @@ def tag_markdown(result: dict) -> str:
 
 
 def language_line(plain: dict, shuffled: dict) -> str:
-    """How much of BEV AP@A the commands carry: shuffling them among the split's samples must cost >= 50 %."""
+    """How much of BEV AP@A the commands carry: with the commands shuffled among the split's samples, at most
+    LANGUAGE_BAR of it may remain (issue 14's bar)."""
     a, b = plain["bev_ap"]["A"], shuffled["bev_ap"]["A"]
     kept = 100.0 * b / a if a > 0 else float("nan")
     return (f"Language ablation: with shuffled commands BEV AP@A falls from {a:.1f} to {b:.1f} "
-            f"({kept:.0f} % kept; the bar is <= 50 %).")
+            f"({kept:.0f} % kept; the bar is <= {100 * LANGUAGE_BAR:.0f} %).")
 
 
 def cost_line(run: Path) -> str:

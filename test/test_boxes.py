@@ -34,11 +34,13 @@ def shapely_ious(a: np.ndarray, b: np.ndarray):
 
 
 # Simple values make shared edges, equal centres and contained boxes likely, the hard cases for clipping.
-coord = st.one_of(st.sampled_from([0.0, 1.0, -1.0, 2.0]), st.floats(-4, 4, allow_nan=False))
+# No subnormal floats: the oracle is wrong on them (a yaw of 5e-324 puts corners at +-1e-323, and GEOS drops a
+# vertex of the intersection: 0.0775 instead of 0.1006, which this module's float32 and float64 both give).
+coord = st.one_of(st.sampled_from([0.0, 1.0, -1.0, 2.0]), st.floats(-4, 4, allow_nan=False, allow_subnormal=False))
 size = st.one_of(st.sampled_from([1.0, 2.0, 4.0]), st.floats(0.2, 6, allow_nan=False))
 # Yaws include the exact degenerate values (multiples of 90 degrees) as well as arbitrary ones.
 yaw = st.one_of(st.sampled_from([0.0, math.pi / 2, -math.pi / 2, math.pi, 3 * math.pi / 2]),
-                st.floats(-2 * math.pi, 2 * math.pi, allow_nan=False))
+                st.floats(-2 * math.pi, 2 * math.pi, allow_nan=False, allow_subnormal=False))
 box = st.tuples(coord, coord, st.floats(-1, 1), size, size, size, yaw).map(lambda t: np.array(t, dtype=np.float64))
 box_list = st.lists(box, min_size=1, max_size=6).map(np.stack)
 
@@ -227,3 +229,14 @@ def test_chunked_evaluation_matches_unchunked(monkeypatch):
     monkeypatch.setattr(B, "_PAIR_CHUNK", 7)
     assert torch.equal(B.iou3d(a, b), full[0]) and torch.equal(B.bev_iou_paired(a, b), full[1])
     assert (full[0] > 0).sum() > 40  # overlapping pairs exist, so the comparison means something
+
+
+def test_subnormal_yaw_is_yaw_zero():
+    """The case the oracle gets wrong (see `coord`): checked against the same boxes at yaw 0 and shapely there."""
+    a = np.array([0.0, 1.375, 0.0, 1.0, 0.201171875, 1.0, 3.25])
+    b = np.array([1.0, 0.0, 0.0, 4.0, 2.0, 1.0, 5e-324])
+    b0 = b.copy()
+    b0[6] = 0.0
+    for dtype in (torch.float32, torch.float64):
+        got = B.bev_iou_paired(torch.tensor(a[None]).to(dtype), torch.tensor(b[None]).to(dtype)).item()
+        assert got == pytest.approx(shapely_ious(a, b0)[0], abs=1e-4)

@@ -80,8 +80,7 @@ def exportable(config: dict) -> None:
     if model.get("image_encoder") is not None or model.get("attributes") is not None:
         raise ExportError("MSSG + Img (model.image_encoder / model.attributes) is not exported yet: the image "
                           "branch and its pseudo-cube lifting run only with backend torch")
-    if model.get("aux_detection") is not None:
-        pass  # train-only head, never run by predict: exported without it
+    # model.aux_detection is a train-only head that predict never runs: exported without it
     text = (model.get("text_encoder") or {}).get("type")
     if text == "gru":
         raise ExportError("model.text_encoder.type 'gru' is not exported: torch.export unrolls the Bi-GRU over a fixed "

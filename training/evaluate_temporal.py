@@ -208,17 +208,11 @@ def _main(argv=None) -> int:
         if args.predictions is None or args.annotations is None:
             parser.error("give --checkpoint MODEL_DIR --dataroot D, or both --predictions P.json and "
                          "--annotations FRAMES.json")
-        from training.metrics import load_json_list
+        from training.metrics import load_json, load_json_list
         from training.temporal_metrics import evaluate_temporal_predictions, format_temporal
 
         predictions = load_json_list(args.predictions, "predictions")
-        path = Path(args.annotations)
-        if not path.is_file():
-            raise FileNotFoundError(f"per-frame GT file not found: {path}")
-        try:
-            gt = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as e:
-            raise ValueError(f"per-frame GT file {path} is not valid JSON: {e}") from None
+        gt = load_json(args.annotations, "per-frame GT")
         result = evaluate_temporal_predictions(predictions, gt, prediction_source=args.predictions,
                                                annotation_source=args.annotations)
         print(format_temporal({"predictions": result}))

@@ -30,16 +30,22 @@ log = logging.getLogger(__name__)
 _SHOW_TOKENS = 5  # how many offending tokens a warning lists
 
 
-def load_json_list(path, what: str) -> list[dict]:
-    """Read a JSON file that must hold a list of objects; errors name the file and what it is."""
+def load_json(path, what: str):
+    """Read a JSON file; a missing or broken one raises an error naming the file and what it is."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what} file not found: {path}")
     try:
         with path.open(encoding="utf-8") as f:
-            data = json.load(f)
+            return json.load(f)
     except json.JSONDecodeError as e:
         raise ValueError(f"{what} file {path} is not valid JSON: {e}") from None
+
+
+def load_json_list(path, what: str) -> list[dict]:
+    """Read a JSON file that must hold a list of objects; errors name the file and what it is."""
+    path = Path(path)
+    data = load_json(path, what)
     if not isinstance(data, list):
         raise ValueError(f"{what} file {path} must hold a JSON list of objects, got {type(data).__name__}")
     for i, rec in enumerate(data):

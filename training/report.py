@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from training.compare import ROW_ORDER, method_name
+from training.metrics import load_json
 
 log = logging.getLogger("training.report")
 
@@ -59,15 +60,6 @@ SUBCOMMANDS = ("cost", "colours", "landing")
 
 
 # ----------------------------------------------------------------------------------------------------------- runs
-
-def _read_json(path: Path, what: str):
-    if not path.is_file():
-        raise FileNotFoundError(f"{what} {path} is missing")
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{what} {path} is not JSON: {e}") from None
-
 
 def _metrics_records(run: Path) -> list[dict]:
     path = run / "metrics.jsonl"
@@ -88,7 +80,7 @@ def read_eval(run: Path, name: str) -> dict:
     record of RUN/metrics.jsonl (no per-command rows then)."""
     path = run / name
     if path.is_file():
-        result = _read_json(path, "evaluation")
+        result = load_json(path, "evaluation")
     elif name == "val.json":
         evals = [r for r in _metrics_records(run) if r.get("type") == "eval" and r.get("split", "val") == "val"]
         if not evals:
@@ -100,13 +92,13 @@ def read_eval(run: Path, name: str) -> dict:
         raise ValueError(f"{path} lacks bev_ap/3d_ap (not a training.evaluate --json result)")
     rows = run / f"{Path(name).stem}_per_command.json"
     if "per_command" not in result and rows.is_file():
-        result = {**result, "per_command": _read_json(rows, "per-command results")}
+        result = {**result, "per_command": load_json(rows, "per-command results")}
     return result
 
 
 def read_run(run: Path, eval_names) -> dict:
     run = Path(run)
-    config = _read_json(run / "config.json", "run config")
+    config = load_json(run / "config.json", "run config")
     return {"run": str(run), "folder": run.name, "config": config, "label": method_name(config),
             "config_name": config.get("name", run.name), "seed": int(config.get("train", {}).get("seed", 0)),
             "evals": {name: read_eval(run, name) for name in eval_names}}
@@ -286,7 +278,7 @@ def tag_table(groups: list[dict], name: str) -> str:
 
 
 def sweep_table(folder: Path) -> tuple[str, dict]:
-    sweep = _read_json(Path(folder) / "sweep.json", "sweep result")
+    sweep = load_json(Path(folder) / "sweep.json", "sweep result")
     key, rows = sweep["key"], sweep.get("rows", [])
     by_value = {str(r["value"]): r for r in rows}
     values = [str(v) for v in sweep.get("values", [r["value"] for r in rows])]
@@ -361,7 +353,7 @@ def _sim_meta(dataroot: Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: the colour analyses need a simulated dataroot (training.sim "
                                 f"writes every object's colour there)")
-    return _read_json(path, "simulator sidecar")
+    return load_json(path, "simulator sidecar")
 
 
 def _commands(dataroot: Path, commands: Path | None, split: str):
@@ -535,7 +527,7 @@ def _main(argv=None) -> int:
             labels, counts = [], []
             for run in args.runs:
                 r = read_run(run, [])
-                predictions = _read_json(Path(run) / args.predictions, "predictions")
+                predictions = load_json(Path(run) / args.predictions, "predictions")
                 labels.append(r["label"] or r["config_name"])
                 counts.append(landing_counts(args.dataroot, predictions, args.commands, args.split, args.tag or None,
                                              args.radius))

@@ -17,7 +17,6 @@ most frames first.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from models.tracking import rigid_inverse
+from training.metrics import load_json
 from training.visualize import BACKGROUND, GT_COLOR, PRED_COLOR, TEXT_COLOR, _bev_panel, _font, _wrap
 
 log = logging.getLogger("training.visualize_temporal")
@@ -33,16 +33,6 @@ PANEL = 340
 LABEL_HEIGHT = 46
 ROW_TITLE = 26
 OK_COLOR, BAD_COLOR, OTHER_COLOR = (120, 220, 120), (255, 110, 110), (255, 160, 60)
-
-
-def _load(path, what):
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{what} file not found: {path}")
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{what} file {path} is not valid JSON: {e}") from None
 
 
 def _switches(row) -> int:
@@ -207,12 +197,12 @@ def _main(argv=None) -> int:
     from training.temporal_metrics import evaluate_temporal_predictions, validate_ground_truth
     from training.visualize import _find_commands
 
-    gt = validate_ground_truth(_load(args.annotations, "per-frame GT"), str(args.annotations))
+    gt = validate_ground_truth(load_json(args.annotations, "per-frame GT"), str(args.annotations))
     rows = []
     for path, label in ((args.baseline, args.baseline_label), (args.predictions, args.label)):
         if path is None:
             continue
-        records = _load(path, "predictions")
+        records = load_json(path, "predictions")
         if not isinstance(records, list):
             raise ValueError(f"predictions file {path} must hold a JSON list")
         result = evaluate_temporal_predictions(records, gt, prediction_source=str(path),

@@ -68,31 +68,10 @@ def test_replayed_bag_gives_the_offline_boxes(sim_dataroot, tmp_path, ros_env):
              command_lead=0.4, progress=False)
 
     env = with_dds_defaults(ros_env)
-    node_log, replay_log = tmp_path / "node.log", tmp_path / "replay.log"
-    node = replay = None
-    try:
-        with open(node_log, "w") as log:
-            node = subprocess.Popen(
-                [sys.executable, "-m", "lidar_grounding_ros.node", "--ros-args", "-p", f"model_path:={model}",
-                 "-p", "num_threads:=2", "-p", "drop_report_period:=1.0", "-p", "track:=false",
-                 "-r", "points:=/LIDAR_TOP", "-r", "command:=/command",
-                 "-r", "camera_info:=/CAM_FRONT/camera_info", "-r", "image:=/CAM_FRONT/image_raw",
-                 "-r", "lidar_to_camera:=/CAM_FRONT/lidar_to_camera"],
-                cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-        with open(replay_log, "w") as log:
-            replay = subprocess.Popen(
-                [sys.executable, "-m", "lidar_grounding_ros.replay", str(bag), "--record", str(tmp_path / "rec"),
-                 "--wait-timeout", "120", "--linger", "3"],
-                cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-            try:
-                replay.wait(300)
-            except subprocess.TimeoutExpired:
-                pytest.fail(f"replay did not finish in 300 s\n{replay_log.read_text()}\n{node_log.read_text()}")
-    finally:
-        stop_process_group(replay)
-        stop_process_group(node)
-    logs = f"--- replay ---\n{replay_log.read_text()}\n--- node ---\n{node_log.read_text()}"
-    assert replay.returncode == 0, logs
+    remaps = ["points:=/LIDAR_TOP", "command:=/command", "camera_info:=/CAM_FRONT/camera_info",
+              "image:=/CAM_FRONT/image_raw", "lidar_to_camera:=/CAM_FRONT/lidar_to_camera"]
+    logs = _replay_through_node(model, bag, tmp_path / "rec", env, tmp_path, remaps, node_params=["track:=false"],
+                                timeout=300)
 
     # Recorded markers: one ADD per grounded cloud, with the cloud's frame and stamp.
     store = messages.typestore()
@@ -128,7 +107,7 @@ def test_replayed_bag_gives_the_offline_boxes(sim_dataroot, tmp_path, ros_env):
         assert online_result[key] == offline_result[key], key
 
 
-def _replay_through_node(model, bag, out, env, tmp_path, remaps, node_params=(), wait_for=()):
+def _replay_through_node(model, bag, out, env, tmp_path, remaps, node_params=(), wait_for=(), timeout=400):
     """Start the node, replay ``bag`` recording the markers to ``out``; returns the logs (asserts success)."""
     node_log, replay_log = tmp_path / "node.log", tmp_path / "replay.log"
     node = replay = None
@@ -150,9 +129,9 @@ def _replay_through_node(model, bag, out, env, tmp_path, remaps, node_params=(),
             replay = subprocess.Popen(command, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT,
                                       start_new_session=True)
             try:
-                replay.wait(400)
+                replay.wait(timeout)
             except subprocess.TimeoutExpired:
-                pytest.fail(f"replay did not finish in 400 s\n{replay_log.read_text()}\n{node_log.read_text()}")
+                pytest.fail(f"replay did not finish in {timeout} s\n{replay_log.read_text()}\n{node_log.read_text()}")
     finally:
         stop_process_group(replay)
         stop_process_group(node)

@@ -88,6 +88,9 @@ SUFFIXES = ["", "", "", ".", ".", " please.", " when it is safe.", " so i can ge
             " i need to grab something.", " we are in a hurry.", " thanks!", " right now."]
 
 
+NOT_IMPERATIVE = ("{", "my ", "that ", "be ", "stop,", "slow down,")
+
+
 @dataclass(frozen=True)
 class Grammar:
     nouns: dict
@@ -105,7 +108,7 @@ class Grammar:
     vehicle_colour: Optional[list] = None   # None: the colour word before the noun; else phrases after it
     ordinal_after: bool = False             # "the car that is second closest" instead of "the second car"
     shuffle_after: bool = False             # the modifiers after the noun (but the relation) in random order
-    not_imperative: tuple = ("{", "my ", "that ", "be ", "stop,", "slow down,")
+    not_imperative: tuple = NOT_IMPERATIVE  # template starts that rule out "can you" in front
 
     def imperative(self, template: str) -> bool:
         """Templates that start with a verb ("park behind {np}") can take "can you" in front."""
@@ -179,7 +182,7 @@ HELDOUT = Grammar(
     vehicle_colour=["that is {c}", "painted {c}", "coloured {c}", "which is {c}", "with {c} paint"],
     ordinal_after=True,
     shuffle_after=True,
-    not_imperative=("{", "my ", "that ", "be ", "stop,", "slow down,", "i'd ", "we ", "see ", "there "),
+    not_imperative=NOT_IMPERATIVE + ("i'd ", "we ", "see ", "there "),
 )
 GRAMMARS = {"train": TRAIN, "heldout": HELDOUT}
 

@@ -6,7 +6,7 @@ import pytest
 
 from training.sim.commands import Program
 from training.sim.reword import main, reword
-from training.sim.wording import HELDOUT, TRAIN, noun_phrase, word
+from training.sim.wording import GRAMMARS, HELDOUT, PARAPHRASE, TRAIN, TRAINING_GRAMMARS, noun_phrase, typo, word
 
 
 def _phrases(grammar):
@@ -18,9 +18,34 @@ def _phrases(grammar):
     return out | set(grammar.far) | set(grammar.clothing) | set(grammar.vehicle_colour or [])
 
 
-def test_heldout_grammar_shares_no_phrase_with_training():
-    assert not _phrases(TRAIN) & _phrases(HELDOUT)
-    assert set(TRAIN.nouns) == set(HELDOUT.nouns) and set(TRAIN.templates) == set(HELDOUT.templates)
+@pytest.mark.parametrize("name", TRAINING_GRAMMARS)
+def test_heldout_grammar_shares_no_phrase_with_training(name):
+    assert "heldout" not in TRAINING_GRAMMARS
+    assert not _phrases(GRAMMARS[name]) & _phrases(HELDOUT)
+    assert set(GRAMMARS[name].nouns) == set(HELDOUT.nouns) and set(GRAMMARS[name].templates) == set(HELDOUT.templates)
+    assert set(GRAMMARS[name].sides) == set(HELDOUT.sides)
+
+
+@pytest.mark.parametrize("name", sorted(GRAMMARS))
+def test_the_mirror_swaps_every_side_phrase_of_every_grammar(name):
+    from training.data.augment import mirror_sides
+
+    sides = GRAMMARS[name].sides
+    for left, right in zip(sides["left"], sides["right"]):
+        assert mirror_sides(f"park next to the car {left}") == f"park next to the car {right}", left
+        assert mirror_sides(f"park next to the car {right}") == f"park next to the car {left}", right
+    for phrase in sides["ahead"]:
+        assert mirror_sides(f"park next to the car {phrase}") == f"park next to the car {phrase}"
+
+
+def test_typos_change_letters_but_not_the_side_words():
+    rng = np.random.default_rng(0)
+    text = "please overtake the white sedan on the left quickly"
+    typed = [typo(text, 1.0, rng) for _ in range(20)]
+    assert all(t != text and t.split(" ")[-3:-1] == ["the", "left"] for t in typed)
+    assert all(len(t.split(" ")) == len(text.split(" ")) for t in typed)  # one edit inside a word, none across
+    assert typo(text, 0.0, rng) == text
+    assert PARAPHRASE.typo_prob > 0 and TRAIN.typo_prob == HELDOUT.typo_prob == 0  # typos are train-time only
 
 
 def test_heldout_words_keep_the_program_and_put_the_relation_last():

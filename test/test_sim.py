@@ -450,3 +450,28 @@ def test_more_commands_per_keyframe_on_fewer_scenes(sim_dataroot, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "training.sim", "--out", str(tmp_path / "bad"), "--train", "4",
                           "--commands-per-keyframe", "5", "5"], capture_output=True, text=True)
     assert bad.returncode == 2 and "lo < hi" in bad.stderr
+
+
+def test_train_wording_mixes_the_training_grammars_and_keeps_val_and_targets(tmp_path):
+    """--train-wording train paraphrase: each train command worded by one of the two (recorded in the sidecar),
+    val by the training grammar only; the held-out grammar is refused."""
+    import json
+
+    from training.sim.dataroot import generate_dataroot
+    from training.sim.wording import PARAPHRASE, TRAIN
+
+    out = tmp_path / "mixed"
+    generate_dataroot(out, seed=2, n_train=40, n_val=10, workers=1, progress=False,
+                      train_wording=("train", "paraphrase"))
+    meta = json.loads((out / "sim" / "meta.json").read_text())["commands"]
+    train = json.loads((out / "talk2car" / "train_commands.json").read_text())["commands"]
+    val = json.loads((out / "talk2car" / "val_commands.json").read_text())["commands"]
+    grammars = [meta[c["command_token"]]["grammar"] for c in train]
+    assert set(grammars) == {"train", "paraphrase"}
+    assert all("grammar" not in meta[c["command_token"]] for c in val)  # val: the default wording, as before
+    own = {n for names in PARAPHRASE.nouns.values() for n in names} - {n for v in TRAIN.nouns.values() for n in v}
+    uses_own = [any(f" {n}" in c["command"].lower() for n in own) for c in train]
+    assert any(u for u, g in zip(uses_own, grammars) if g == "paraphrase")
+    assert not any(u for u, g in zip(uses_own, grammars) if g == "train")
+    with pytest.raises(ValueError, match="held-out grammar is for evaluation only"):
+        generate_dataroot(tmp_path / "bad", n_train=4, n_val=1, workers=1, progress=False, train_wording=("heldout",))

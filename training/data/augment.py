@@ -79,7 +79,7 @@ def move_boxes(boxes: np.ndarray, matrix: np.ndarray, scale: float) -> np.ndarra
 
 
 # "on the left", "to our right", "on the left-hand side", "left of us" ...: sides, not "right behind" / "right now"
-_SIDE_PHRASE = re.compile(r"\b((?:on|to|at|off to|over on) (?:the|your|our) )(left|right)(\b|-hand|hand)|"
+_SIDE_PHRASE = re.compile(r"\b((?:on|to|at|towards|off to|over on) (?:the|your|our) )(left|right)(\b|-hand|hand)|"
                           r"\b(left|right)( of us\b)")
 _OTHER = {"left": "right", "right": "left"}
 

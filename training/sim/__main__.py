@@ -14,6 +14,7 @@ from pathlib import Path
 
 from training.sim.dataroot import DEFAULT_TRAIN, DEFAULT_VAL, generate_dataroot
 from training.sim.generate import COMMANDS_PER_SAMPLE
+from training.sim.wording import TRAINING_GRAMMARS
 
 log = logging.getLogger("training.sim")
 
@@ -52,6 +53,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="commands asked of each keyframe, drawn in [LO, HI): more commands on the same scenes cost "
                         "almost nothing (the scenes are the expensive part); each target is then re-worded as often "
                         "as needed")
+    p.add_argument("--train-wording", nargs="+", default=["train"], choices=list(TRAINING_GRAMMARS),
+                   metavar="GRAMMAR",
+                   help=f"grammars that word the train commands, one drawn per command ({', '.join(TRAINING_GRAMMARS)};"
+                        " 'paraphrase' has its own synonyms, templates, word order and typos); val always uses 'train'"
+                        " and the held-out grammar is never used here")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, warnings only")
     return p.parse_args(argv)
 
@@ -68,7 +74,8 @@ def _main(argv=None) -> int:
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     summary = generate_dataroot(args.out, seed=args.seed, n_train=args.train, n_val=args.val, workers=args.workers,
-                                progress=not args.quiet, commands_per_keyframe=tuple(args.commands_per_keyframe))
+                                progress=not args.quiet, commands_per_keyframe=tuple(args.commands_per_keyframe),
+                                train_wording=tuple(args.train_wording))
     log.info("wrote %s: %s", args.out, summary.one_line())
     return 0
 

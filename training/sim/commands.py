@@ -20,7 +20,7 @@ from typing import Optional
 import numpy as np
 
 from training.classes import to_super_class
-from training.sim.wording import word
+from training.sim.wording import GRAMMARS, word
 
 TAGS = ("class", "color", "side", "ordinal", "relation", "size", "far")
 FAR_M = 30.0                        # the ``far`` tag: the referred object is more than 30 m away
@@ -352,6 +352,7 @@ class Command:
     program: Program
     text: str
     tags: list[str] = field(default_factory=list)
+    grammar: str = "train"   # the wording's grammar (training.sim.wording.GRAMMARS)
 
 
 # How often each class is the referred object in real Talk2Car (relative weights).
@@ -360,11 +361,13 @@ TARGET_WEIGHT = {"car": 1.0, "pedestrian": 1.1, "truck": 1.4, "bus": 1.5, "motor
 
 
 def make_commands(referable: list[ObjectView], objects: list[ObjectView], n: int,
-                  rng: np.random.Generator, taken: Optional[set] = None, wordings: int = 2) -> list[Command]:
+                  rng: np.random.Generator, taken: Optional[set] = None, wordings: int = 2,
+                  grammars: tuple = ("train",)) -> list[Command]:
     """Up to ``n`` commands about the referable objects of one image, each unique in wording.
 
     Distinct targets first; when there are fewer targets than ``n``, further commands re-word a
-    target with another of its minimal programs, up to ``wordings`` commands per target.
+    target with another of its minimal programs, up to ``wordings`` commands per target. Each command is worded
+    by one of ``grammars`` (names in :data:`~training.sim.wording.GRAMMARS`), drawn uniformly when several.
     """
     taken = set() if taken is None else taken
     if not referable:
@@ -383,10 +386,11 @@ def make_commands(referable: list[ObjectView], objects: list[ObjectView], n: int
             programs[i] = find_program(target, objects, rng)  # a second command: maybe another program
         if programs[i] is None:
             continue
+        grammar = grammars[int(rng.integers(len(grammars)))] if len(grammars) > 1 else grammars[0]
         for _ in range(10):
-            text = word(programs[i], rng)
+            text = word(programs[i], rng, GRAMMARS[grammar])
             if text not in taken:
                 taken.add(text)
-                out.append(Command(target, programs[i], text, tags_for(programs[i], target)))
+                out.append(Command(target, programs[i], text, tags_for(programs[i], target), grammar))
                 break
     return out

@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from training.sim import nuscenes_writer as W
 from training.sim.generate import COMMANDS_PER_SAMPLE, SAMPLES_PER_SCENE, SceneJob, SceneResult, simulate_scene
+from training.sim.wording import TRAINING_GRAMMARS
 
 log = logging.getLogger(__name__)
 
@@ -76,13 +77,21 @@ def default_workers() -> int:
 
 def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_val: int = DEFAULT_VAL,
                       workers: int | None = None, progress: bool = True,
-                      commands_per_keyframe: tuple[int, int] = COMMANDS_PER_SAMPLE) -> Summary:
+                      commands_per_keyframe: tuple[int, int] = COMMANDS_PER_SAMPLE,
+                      train_wording: tuple[str, ...] = ("train",)) -> Summary:
     """Write the dataroot; returns a summary. Same arguments, same bytes (any ``workers``).
     ``commands_per_keyframe`` (lo, hi): commands asked of each keyframe, drawn in [lo, hi) (more commands on
-    the same scenes cost almost nothing: the scenes are the expensive part)."""
+    the same scenes cost almost nothing: the scenes are the expensive part). ``train_wording``: the grammars
+    (``training.sim.wording.TRAINING_GRAMMARS``) that word the train commands, one drawn per command; val is
+    always worded by ``train``, so val numbers stay comparable across dataroots."""
     dataroot = Path(dataroot)
     if n_train <= 0 or n_val <= 0:
         raise ValueError(f"need positive command counts, got train={n_train} val={n_val}")
+    train_wording = tuple(train_wording)
+    unknown = [g for g in train_wording if g not in TRAINING_GRAMMARS]
+    if not train_wording or unknown:
+        raise ValueError(f"train wording {list(train_wording)}: each must be one of {list(TRAINING_GRAMMARS)} "
+                         "(the held-out grammar is for evaluation only: python -m training.sim.reword)")
     lo, hi = (int(v) for v in commands_per_keyframe)
     if not 1 <= lo < hi:
         raise ValueError(f"commands per keyframe must be 1 <= lo < hi, got {commands_per_keyframe}")
@@ -120,7 +129,9 @@ def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_v
                 if first + count > len(names[split]):
                     raise ValueError(f"--{split} {n} needs more scenes than the {len(names[split])} nuScenes "
                                      f"{split} scene names; ask for fewer commands")
-                jobs += [SceneJob(seed, split, i, names[split][i], (lo, hi)) for i in range(first, first + count)]
+                grammars = train_wording if split == "train" else ("train",)
+                jobs += [SceneJob(seed, split, i, names[split][i], (lo, hi), grammars)
+                         for i in range(first, first + count)]
             if not jobs:
                 break
             if bar.n + len(jobs) > bar.total:

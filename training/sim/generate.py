@@ -45,6 +45,7 @@ class SceneJob:
     index: int          # position among the split's scenes
     name: str           # a real nuScenes scene name of that split
     commands_per_sample: tuple = COMMANDS_PER_SAMPLE  # commands asked of each keyframe, [lo, hi)
+    grammars: tuple = ("train",)  # the wordings' grammars (training.sim.wording), one drawn per command
 
 
 @dataclass
@@ -255,7 +256,8 @@ def simulate_scene(job: SceneJob, dataroot: Path) -> SceneResult:
         by_token = {v.token: (cb, cr) for v, cb, cr in referable}
         # more commands than the default ask re-word each target as often as needed (the default keeps two)
         wordings = 2 if tuple(job.commands_per_sample) == COMMANDS_PER_SAMPLE else max(2, job.commands_per_sample[1])
-        for c in make_commands([v for v, _, _ in referable], views, n_cmd, rng, taken_texts, wordings):
+        for c in make_commands([v for v, _, _ in referable], views, n_cmd, rng, taken_texts, wordings,
+                               job.grammars):
             cam_box, corners = by_token[c.target.token]
             cmd_token = tok("command", k, c.target.token, c.text)
             res.commands.append(W.talk2car_entry(
@@ -264,6 +266,8 @@ def simulate_scene(job: SceneJob, dataroot: Path) -> SceneResult:
                 box_token=c.target.token, command_token=cmd_token, **{"2d_box": _box_2d(corners, K)},
                 t2c_img="", tags=c.tags))
             meta_cmd[cmd_token] = {"program": c.program.to_dict()}
+            if job.grammars != ("train",):  # the default wording keeps the sidecar as it was
+                meta_cmd[cmd_token]["grammar"] = c.grammar
 
     # --- instances and annotation chains --------------------------------------------------------
     for idx in sorted(ann_by_obj):

@@ -5,7 +5,8 @@ modifier phrases, where the colour goes, action templates and filler. ``TRAIN`` 
 writes. ``HELDOUT`` says the same programs with other templates, other synonyms and another word order (colour
 and ordinal after the noun, modifiers in random order): ``python -m training.sim.reword`` re-words a split with
 it, so AP on it against AP on the original wording measures how grounding holds when the words change and the
-targets do not (issue 14's held-out wording bar).
+targets do not (issue 14's held-out wording bar). ``PARAPHRASE`` is a second training grammar with its own words (and typos),
+for train-time wording diversity.
 """
 from __future__ import annotations
 
@@ -109,6 +110,7 @@ class Grammar:
     ordinal_after: bool = False             # "the car that is second closest" instead of "the second car"
     shuffle_after: bool = False             # the modifiers after the noun (but the relation) in random order
     not_imperative: tuple = NOT_IMPERATIVE  # template starts that rule out "can you" in front
+    typo_prob: float = 0.0                  # per word: one letter swapped, dropped or doubled (see :func:`typo`)
 
     def imperative(self, template: str) -> bool:
         """Templates that start with a verb ("park behind {np}") can take "can you" in front."""
@@ -184,7 +186,75 @@ HELDOUT = Grammar(
     shuffle_after=True,
     not_imperative=NOT_IMPERATIVE + ("i'd ", "we ", "see ", "there "),
 )
-GRAMMARS = {"train": TRAIN, "heldout": HELDOUT}
+# A second training grammar (issue 14's train-time wording diversity): its own synonyms and templates, a vehicle's
+# colour after the noun, modifiers in random order, and typos. It shares no phrase with HELDOUT (tested), so
+# the held-out wording stays unseen; mixed with TRAIN by ``python -m training.sim --train-wording train paraphrase``.
+PARAPHRASE = Grammar(
+    nouns={
+        "car": ["car", "sedan", "station wagon", "coupe", "suv", "estate car"],
+        "vehicle": ["vehicle", "motorcar"],
+        "truck": ["truck", "panel van", "cargo truck", "utility truck"],
+        "bus": ["bus", "minibus", "omnibus", "tour bus"],
+        "trailer": ["trailer", "towed trailer", "box trailer"],
+        "construction_vehicle": ["construction vehicle", "loader", "crane truck", "earth mover"],
+        "motorcycle": ["motorcycle", "motor bike", "two-wheeler", "vespa"],
+        "bicycle": ["bicycle", "bicycle rider", "cyclist", "mountain bike"],
+        "pedestrian": ["pedestrian", "person walking", "gentleman", "girl", "boy", "someone"],
+        "child": ["child", "kiddo", "young kid", "schoolkid"],
+        "worker": ["worker", "workman in a vest", "construction guy", "road crew member"],
+        "cone": ["cone", "street cone", "traffic pylon", "witch hat"],
+        "barrier": ["barrier", "roadblock barrier", "concrete barrier", "blockade"],
+    },
+    sides={
+        "left": ["on the left", "towards the left", "on the left side", "on the left side of the street",
+                 "to your left"],
+        "right": ["on the right", "towards the right", "on the right side", "on the right side of the street",
+                  "to your right"],
+        "ahead": ["before us", "in front", "ahead", "straight in front of us"],
+    },
+    far=["quite far ahead", "far off", "some distance away", "far in front", "down the road"],
+    ordinals={1: ["closest", "nearest", "first"], 2: ["second", "second nearest"], 3: ["third", "third nearest"]},
+    sizes={"big": ["big", "large", "enormous", "oversized"], "small": ["small", "little", "compact", "mini"]},
+    sizes_people={"big": ["tall", "big", "grown"], "small": ["little", "short", "small"]},
+    relations={
+        "behind": ["behind {a}", "back of {a}", "directly behind {a}", "in back of {a}"],
+        "in_front_of": ["in front of {a}", "ahead of {a} a bit", "in front of where {a} is", "up front of {a}"],
+        "next_to": ["next to {a}", "beside {a}", "by the side of {a}", "right beside {a}"],
+        "near": ["near {a}", "nearby {a}", "close to {a}", "a bit near {a}"],
+    },
+    clothing=["in {c}", "in a {c} shirt", "in a {c} coat", "with {c} clothing", "who is dressed in {c}"],
+    templates={
+        "vehicle": [
+            "park behind {np}", "go behind {np}", "stop beside {np}", "pull in beside {np}", "follow {np}",
+            "stick with {np}", "drive by {np}", "let {np} through", "get behind {np} and stop",
+            "drive up to {np}", "find a spot next to {np}", "keep away from {np}", "pull alongside {np}",
+            "we need to follow {np}", "my brother is in {np}, stop by it", "move closer to {np}",
+            "do not bump into {np}", "line up behind {np}", "slow down behind {np}", "stop near {np}",
+        ],
+        "person": [
+            "pick up {np}", "stop beside {np}", "pull up for {np}", "wait so {np} can cross", "let {np} walk by",
+            "drop me off by {np}", "go slow near {np}", "give {np} a lift", "stop and let {np} in",
+            "that is {np}, pick them up", "drive up to {np}", "look out for {np}", "stop by {np}",
+        ],
+        "cycle": [
+            "pass by {np} slowly", "let {np} go ahead", "follow {np}", "look out for {np}", "go slow behind {np}",
+            "keep back behind {np}", "pass {np} when you can", "stop behind {np}", "park beside {np}",
+        ],
+        "static": [
+            "go around {np}", "avoid hitting {np}", "park beside {np}", "stop short of {np}",
+            "drive by {np}", "do not hit {np}", "stop near {np}", "keep away from {np}",
+        ],
+    },
+    request_prefixes=["can you ", "please ", "could you ", "would you please ", "go ahead and "],
+    prefixes=["", "", "", "", "hey ", "ok, ", "driver, ", "excuse me, ", "hmm, "],
+    suffixes=["", "", ".", ".", " please", " now.", " thanks.", " when you can.", " ok?", " alright?"],
+    vehicle_colour=["in {c}", "of a {c} colour", "with a {c} body", "{c} in colour", "whose paint is {c}"],
+    shuffle_after=True,
+    not_imperative=NOT_IMPERATIVE + ("we ", "do not "),
+    typo_prob=0.02,
+)
+GRAMMARS = {"train": TRAIN, "paraphrase": PARAPHRASE, "heldout": HELDOUT}
+TRAINING_GRAMMARS = ("train", "paraphrase")   # HELDOUT is for evaluation only
 
 
 def noun_phrase(p, rng: np.random.Generator, grammar: Grammar = TRAIN, determiner: Optional[str] = None) -> str:
@@ -216,6 +286,24 @@ def noun_phrase(p, rng: np.random.Generator, grammar: Grammar = TRAIN, determine
     return " ".join([determiner, *pre, noun, *post])
 
 
+SIDE_LETTERS = ("left", "right")   # typos spare the side words: the left/right mirror must still find them
+
+
+def typo(text: str, prob: float, rng: np.random.Generator) -> str:
+    """Each word of 4+ letters (but the side words) gets, with probability ``prob``, one letter swapped with the
+    next, dropped or doubled: how people type into a phone, and what WordPiece then splits differently."""
+    words = text.split(" ")
+    hit = rng.random(len(words)) < prob
+    for i in np.flatnonzero(hit):
+        w = words[int(i)]
+        if len(w) < 4 or not w.isalpha() or any(s in w.lower() for s in SIDE_LETTERS):
+            continue
+        j, kind = int(rng.integers(1, len(w) - 1)), int(rng.integers(3))
+        words[int(i)] = (w[:j] + w[j + 1] + w[j] + w[j + 2:] if kind == 0 else
+                         w[:j] + w[j + 1:] if kind == 1 else w[:j] + w[j] + w[j:])
+    return " ".join(words)
+
+
 def word(program, rng: np.random.Generator, grammar: Grammar = TRAIN) -> str:
     """A Talk2Car-like command for the program: an action template, a noun phrase, some filler."""
     pick = lambda xs: xs[int(rng.integers(len(xs)))]  # noqa: E731
@@ -226,6 +314,8 @@ def word(program, rng: np.random.Generator, grammar: Grammar = TRAIN) -> str:
     if "please" in prefix:
         suffix = suffix.replace(" please.", ".")
     text = prefix + template.format(np=noun_phrase(program, rng, grammar)) + suffix
+    if grammar.typo_prob:
+        text = typo(text, grammar.typo_prob, rng)
     if rng.random() < 0.25:
         text = text[0].upper() + text[1:]
     return text

@@ -1,4 +1,4 @@
-"""train.lr_scale parameter groups and resuming with a changed schedule length (training.train)."""
+"""train.lr_scale parameter groups, train.freeze, and resuming with a changed schedule length (training.train)."""
 import math
 
 import pytest
@@ -6,7 +6,7 @@ import torch
 
 from training.checkpoint import build_model, save_training_state
 from training.config import load_config
-from training.train import build_optimizer, resume_state
+from training.train import build_optimizer, freeze, resume_state
 
 
 class TwoPart(torch.nn.Module):
@@ -38,6 +38,22 @@ def test_lr_scale_gives_the_prefix_its_own_onecycle_peak():
 def test_lr_scale_naming_no_parameters_is_an_error():
     with pytest.raises(ValueError, match="text_encodr"):
         build_optimizer(_cfg(lr_scale={"text_encodr": 0.1}), TwoPart(), total_steps=10)
+
+
+def test_freeze_keeps_the_prefix_as_initialised_and_out_of_the_optimizer():
+    model = TwoPart()
+    before, bias = model.text_encoder.weight.detach().clone(), model.text_encoder.bias.detach().clone()
+    assert freeze(model, ["text_encoder.weight"]) == 9
+    optimizer, _ = build_optimizer(_cfg(lr_scale={"text_encoder": 0.1}), model, total_steps=10)
+    assert all(p is not model.text_encoder.weight for g in optimizer.param_groups for p in g["params"])
+    for _ in range(3):
+        optimizer.zero_grad()
+        model.head(model.text_encoder(torch.ones(2, 3))).sum().backward()
+        optimizer.step()
+    assert torch.equal(model.text_encoder.weight, before) and model.text_encoder.weight.grad is None
+    assert not torch.equal(model.text_encoder.bias, bias)  # the rest of the prefix still trains
+    with pytest.raises(ValueError, match="no parameters under 'text_encodr'"):
+        freeze(TwoPart(), ["text_encodr"])
 
 
 def test_resume_with_a_longer_schedule_continues_instead_of_running_past_the_end(tmp_path):

@@ -110,13 +110,31 @@ def param_groups(model: torch.nn.Module, lr: float, lr_scale: dict | None) -> li
                                            for pre in lr_scale]
 
 
+def freeze(model: torch.nn.Module, prefixes) -> int:
+    """``train.freeze``: parameter-name prefixes kept at their initial values (no gradient, no optimizer state),
+    e.g. the text encoder's 11.7M-row word embeddings (``text_encoder.bert.embeddings.word_embeddings``): their
+    dense gradient and update were a sixth of a main-job step, and a frozen pretrained vocabulary keeps the words
+    training never uses where the pretraining put them. Returns the number of parameters frozen."""
+    frozen = 0
+    for prefix in prefixes or []:
+        hits = [p for name, p in model.named_parameters() if name == prefix or name.startswith(prefix + ".")]
+        if not hits:
+            raise ValueError(f"train.freeze: no parameters under {prefix!r}")
+        for param in hits:
+            param.requires_grad_(False)
+            frozen += param.numel()
+    return frozen
+
+
 def build_optimizer(train_cfg: dict, model: torch.nn.Module, total_steps: int):
     opt_type = train_cfg.get("optimizer", "adamw").lower()
     lr = float(train_cfg.get("lr", 1e-3))
     wd = float(train_cfg.get("weight_decay", 0.01))
     params = param_groups(model, lr, train_cfg.get("lr_scale"))
     if opt_type == "adamw":
-        optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=wd, betas=(0.95, 0.99))
+        # fused: one kernel over all parameters instead of a Python loop over them; on CPU the loop was a third of
+        # a main-job step (134 vs 28 ms per update of the 15.8M parameters at 1 thread), same arithmetic
+        optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=wd, betas=(0.95, 0.99), fused=True)
     elif opt_type == "sgd":
         optimizer = torch.optim.SGD(params, lr=lr, momentum=float(train_cfg.get("momentum", 0.9)), weight_decay=wd)
     else:
@@ -263,6 +281,9 @@ def train(args) -> dict:
         config.setdefault("provenance", {})["init_from"] = str(args.init_from)
         if args.init_only:
             config["provenance"]["init_only"] = list(args.init_only)
+    if train_cfg.get("freeze"):
+        log.info("train.freeze: %d parameters kept as initialised (%s)", freeze(model, train_cfg["freeze"]),
+                 ", ".join(train_cfg["freeze"]))
     optimizer, scheduler = build_optimizer(train_cfg, model, total_steps)
     step, best, best_step = 0, -math.inf, None
     counted: dict[str, float] = {}

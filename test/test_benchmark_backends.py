@@ -58,3 +58,23 @@ def test_rows_per_backend_with_gflop_matmul_reference_and_skips(tmp_path, nuscen
     assert "thin_pillars_onnxruntime_over_torch" in bench["ratios"]
     assert "thin_pillars_over_thin_voxelnet" in bench["ratios"]  # torch rows against each other, as before
     assert "matmul 2048^2 fp32" in out.stdout
+
+
+def test_rounds_interleave_backends_and_take_medians(tmp_path, nuscenes_samples_dir):
+    """--rounds 2: each backend timed twice, interleaved; the row is the median of its rounds and the ratio the
+    median of the per-round ratios."""
+    (tmp_path / "thin_pillars.yaml").write_text(PILLARS)
+    out = subprocess.run([sys.executable, "-m", "training.benchmark", "--configs", str(tmp_path / "thin_pillars.yaml"),
+                          "--backends", "torch", "onnxruntime", "--runs", "20", "--warmup", "1", "--rounds", "2",
+                          "--json", str(tmp_path / "B.json")], capture_output=True, text=True, cwd=REPO, timeout=1200)
+    assert out.returncode == 0, out.stderr[-3000:]
+    bench = json.loads((tmp_path / "B.json").read_text())
+    assert bench["rounds"] == 2 and [r["backend"] for r in bench["rows"]] == ["torch", "onnxruntime"]
+    for r in bench["rows"]:
+        assert len(r["ms_median_rounds"]) == 2 and r["ms_median"] == pytest.approx(sum(r["ms_median_rounds"]) / 2)
+    per_round = bench["ratio_rounds"]["thin_pillars_onnxruntime_over_torch"]
+    torch_row, ort_row = bench["rows"]
+    assert per_round == pytest.approx([o / t for o, t in zip(ort_row["ms_median_rounds"], torch_row["ms_median_rounds"])])
+    assert bench["ratios"]["thin_pillars_onnxruntime_over_torch"] == pytest.approx(sum(per_round) / 2)
+    order = [line.split(":")[0] for line in out.stderr.splitlines() if line.endswith(" ms")]
+    assert order == ["thin_pillars / torch", "thin_pillars / onnxruntime"] * 2  # interleaved

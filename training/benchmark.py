@@ -265,6 +265,17 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def combine_rounds(rows: list[dict]) -> dict:
+    """One row from the rounds of one (config, backend): median of the per-round medians and p90s, the largest
+    RSS, each round's median kept in ``ms_median_rounds``."""
+    out = dict(rows[len(rows) // 2])
+    out["ms_median"] = float(np.median([r["ms_median"] for r in rows]))
+    out["ms_p90"] = float(np.median([r["ms_p90"] for r in rows]))
+    out["peak_rss_mb"] = max(r["peak_rss_mb"] for r in rows)
+    out["ms_median_rounds"] = [r["ms_median"] for r in rows]
+    return out
+
+
 def build_parser(prog: str = "python -m training.benchmark", description: str = __doc__,
                  json_help: str = "write {machine, rows, ratios} here") -> argparse.ArgumentParser:
     """The model-row flags; ``python -m lidar_grounding_ros.benchmark`` adds its node and PointCloud2 ones."""
@@ -276,6 +287,10 @@ def build_parser(prog: str = "python -m training.benchmark", description: str = 
     p.add_argument("--threads", type=int, default=2, help="CPU threads of every backend")
     p.add_argument("--backends", nargs="+", default=["torch"], choices=["torch", "onnxruntime", "openvino"],
                    help="one row per config and backend (onnxruntime / openvino: the config's export)")
+    p.add_argument("--rounds", type=int, default=1,
+                   help="time each config's backends this many times, interleaved (torch, onnxruntime, openvino, "
+                        "torch, ...): a row's ms_median is the median of its rounds and each ratio the median of the "
+                        "per-round ratios, so a machine whose speed drifts during the run shifts both sides alike")
     p.add_argument("--json", type=Path, help=json_help)
     return p
 
@@ -295,6 +310,9 @@ def run_rows(args, parser: argparse.ArgumentParser) -> dict:
 
     if args.runs < 20:
         parser.error("--runs must be >= 20")
+    rounds = int(getattr(args, "rounds", 1))
+    if rounds < 1:
+        parser.error("--rounds must be >= 1")
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads),
                HF_HUB_OFFLINE="1")
     common = ["--runs", str(args.runs), "--warmup", str(args.warmup), "--threads", str(args.threads)]
@@ -310,30 +328,41 @@ def run_rows(args, parser: argparse.ArgumentParser) -> dict:
                 if backend in prepared["skipped"]:
                     skipped.append({"name": name, "backend": backend, "reason": prepared["skipped"][backend]})
                     print(f"{name} / {backend}: skipped: {prepared['skipped'][backend]}", file=sys.stderr)
-                    continue
-                row = _child([*common, "--_row", config, checkpoint, backend,
-                              prepared["exports"].get(backend, "")], env)
+            timed = [b for b in backends if b not in prepared["skipped"]]
+            per_round = {b: [] for b in timed}
+            for _ in range(rounds):
+                for backend in timed:
+                    row = _child([*common, "--_row", config, checkpoint, backend,
+                                  prepared["exports"].get(backend, "")], env)
+                    per_round[backend].append(row)
+                    print(f"{name} / {backend}: {row['ms_median']:.1f} ms", file=sys.stderr)
+            for backend in timed:
+                row = combine_rounds(per_round[backend])
                 row["gflop"], row["gflop_text"] = prepared["gflop"], prepared["gflop_text"]
                 row["pct_of_matmul"] = 100.0 * row["gflop"] / (row["ms_median"] / 1e3) / machine["matmul_gflops"]
                 rows.append(row)
                 print(format_table(rows[-1:]).splitlines()[-1], file=sys.stderr)
     machine["matmul_gflops_after"] = _child([*common, "--_matmul"], env)["gflops"]
-    ratios = {}
-    torch_rows = {r["name"]: r["ms_median"] for r in rows if r["backend"] == "torch"}
+    ratios, ratio_rounds = {}, {}
+    torch_rows = {r["name"]: r for r in rows if r["backend"] == "torch"}
     names = list(torch_rows)
     for i, a in enumerate(names):
         for b in names[i + 1:]:
-            ratios[f"{a}_over_{b}"] = torch_rows[a] / torch_rows[b]
-    for r in rows:  # each exported backend against torch eager on the same config
+            ratios[f"{a}_over_{b}"] = torch_rows[a]["ms_median"] / torch_rows[b]["ms_median"]
+    for r in rows:  # each exported backend against torch eager on the same config, round by round
         if r["backend"] != "torch" and r["name"] in torch_rows:
-            ratios[f"{r['name']}_{r['backend']}_over_torch"] = r["ms_median"] / torch_rows[r["name"]]
+            key = f"{r['name']}_{r['backend']}_over_torch"
+            ratio_rounds[key] = [a / b for a, b in zip(r["ms_median_rounds"], torch_rows[r["name"]]["ms_median_rounds"])]
+            ratios[key] = float(np.median(ratio_rounds[key]))
     # the paper's claim (single shot is cheaper than detect-then-match): first MSSG / GBD pair on one point encoder
     pair = next(((m, g) for m in rows for g in rows if m.get("model_type") == "mssg" and g.get("model_type") == "gbd"
                  and m.get("point_encoder") == g.get("point_encoder") and m["backend"] == g["backend"] == "torch"),
                 None)
     if pair:
         ratios["mssg_over_gbd"] = pair[0]["ms_median"] / pair[1]["ms_median"]
-    result = {"machine": machine, "rows": rows, "ratios": ratios, "skipped": skipped}
+    result = {"machine": machine, "rows": rows, "ratios": ratios, "skipped": skipped, "rounds": rounds}
+    if rounds > 1:
+        result["ratio_rounds"] = ratio_rounds
     print(format_table(rows))
     print(f"matmul 2048^2 fp32, {args.threads} threads: {machine['matmul_gflops']:.1f} GFLOP/s before the rows, "
           f"{machine['matmul_gflops_after']:.1f} after")

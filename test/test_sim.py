@@ -447,6 +447,8 @@ def test_more_commands_per_keyframe_on_fewer_scenes(sim_dataroot, tmp_path):
     _, default_rate = per_keyframe(sim_dataroot)
     assert len(dense) == 40 and dense_rate > 1.5 * default_rate
     assert len({c["command"] for c in dense}) == len(dense)
+    val = "talk2car/val_commands.json"  # val keeps the default density: the same commands as the default dataroot
+    assert (out / val).read_bytes() == (sim_dataroot / val).read_bytes()
     bad = subprocess.run([sys.executable, "-m", "training.sim", "--out", str(tmp_path / "bad"), "--train", "4",
                           "--commands-per-keyframe", "5", "5"], capture_output=True, text=True)
     assert bad.returncode == 2 and "lo < hi" in bad.stderr

@@ -3,8 +3,8 @@
     python -m training.quickstart --out runs/quickstart
 
 Steps (each skipped when its output already exists, so a rerun resumes):
-1. `python -m training.sim --out OUT/sim --train 8000` (the embedded nuScenes-format dataroot, 4x the simulator's
-   default scenes),
+1. `python -m training.sim --out OUT/sim --train 16000 --commands-per-keyframe 6 12` (the embedded nuScenes-format
+   dataroot: 4x the simulator's default scenes, twice its commands per train keyframe),
 2. `python -m training.train --config mssg_late_sim.yaml --out OUT/mssg --set train.steps=N`: the same wall time on
    every machine. A short calibration run measures this machine's steps/s, and N fills what is left of
    `--budget-minutes` after simulating and before evaluating; N is printed, and `--max-steps N` reproduces the
@@ -33,7 +33,11 @@ log = logging.getLogger("training.quickstart")
 DEFAULT_BUDGET_MINUTES = 14.0
 # 4x the simulator's default scenes: at the same 928 steps, +4.2 ± 1.1 BEV AP@A on a 2,000-command dev dataroot
 # of another seed (31.4 against 27.2; the README's "Accuracy per CPU-second")
-DEFAULT_TRAIN_COMMANDS = 8000
+DEFAULT_TRAIN_COMMANDS = 16000
+# twice the simulator's default commands per train keyframe, on the same ~160 scenes: at 928 steps +3.5 ± 1.0 BEV
+# AP@A on the dev dataroot (34.9 against 31.4) for 1.33x the CPU per step (the scenes' BEV is computed once per
+# keyframe, whatever its number of commands)
+DEFAULT_COMMANDS_PER_KEYFRAME = (6, 12)
 CALIBRATION_STEPS = (10, 30)     # steps/s measured between these two logged steps of a throwaway run
 EVAL_RESERVE = 0.12              # share of the budget kept for evaluation (plain + shuffled), gallery and table
 MIN_STEPS = 50
@@ -140,6 +144,10 @@ def _main(argv=None) -> int:
     p.add_argument("--train-commands", type=int, default=DEFAULT_TRAIN_COMMANDS,
                    help="train commands to simulate (python -m training.sim --train): more scenes generalise better "
                         "to unseen ones at the same step count, and simulating costs less than the steps it displaces")
+    p.add_argument("--commands-per-keyframe", type=int, nargs=2, metavar=("LO", "HI"),
+                   default=list(DEFAULT_COMMANDS_PER_KEYFRAME),
+                   help="commands asked of each train keyframe (python -m training.sim --commands-per-keyframe): more "
+                        "language supervision per BEV pass")
     p.add_argument("--set", dest="overrides", action="append", default=[], help="training config overrides")
     p.add_argument("--budget-minutes", type=float, default=DEFAULT_BUDGET_MINUTES,
                    help="wall-clock budget of the whole job (simulate, calibrate, train, evaluate): the training "
@@ -168,7 +176,8 @@ def _main(argv=None) -> int:
     sim, run = out / "sim", out / "mssg"
     timings = {}
     timings["simulate"] = run_step("simulate", [py, "-m", "training.sim", "--out", str(sim), "--seed", str(args.seed),
-                                                "--train", str(args.train_commands)],
+                                                "--train", str(args.train_commands), "--commands-per-keyframe",
+                                                *(str(v) for v in args.commands_per_keyframe)],
                                    done=sim / "talk2car" / "val_commands.json")
     train_cmd = [py, "-m", "training.train", "--config", args.config, "--out", str(run), "--dataroot", str(sim)]
     for item in args.overrides:

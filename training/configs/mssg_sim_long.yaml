@@ -1,8 +1,9 @@
 # The embedded default's long schedule (issue 14): the main job's mssg_late_sim (late fusion, grouped batches, the
-# auxiliary detection head) trained 12x longer, sized to finish within 2 hours on 2 CPU cores. Resumable:
+# auxiliary detection head) trained 11,136 steps (5x the main job's), a fixed step count whatever the dataroot's size,
+# sized to finish well within 2 hours on 2 CPU cores. Resumable:
 # python -m training.train ... --resume continues from RUN/last/ (saved every 500 steps). RUN/model is the last
 # step; nothing is selected on val.
 _base_: mssg_late_sim.yaml
 train:
-  epochs: 48            # 48 x 232 steps of 2 keyframes (~8.6 commands) on the default dataroot = 11,136 steps
+  steps: 11136          # 48 epochs of the default 2,000-command dataroot (232 steps of 2 keyframes each)
   save_every_steps: 500

@@ -50,9 +50,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="processes (parallel over scenes); default: the CPUs available, at most 8")
     p.add_argument("--commands-per-keyframe", type=_positive, nargs=2, metavar=("LO", "HI"),
                    default=list(COMMANDS_PER_SAMPLE),
-                   help="commands asked of each keyframe, drawn in [LO, HI): more commands on the same scenes cost "
-                        "almost nothing (the scenes are the expensive part); each target is then re-worded as often "
-                        "as needed")
+                   help="commands asked of each train keyframe, drawn in [LO, HI): more commands on the same scenes "
+                        "cost almost nothing (the scenes are the expensive part); each target is then re-worded as "
+                        "often as needed. Val keeps the default, so it is the same as any other dataroot of the seed")
     p.add_argument("--train-wording", nargs="+", default=["train"], choices=list(TRAINING_GRAMMARS),
                    metavar="GRAMMAR",
                    help=f"grammars that word the train commands, one drawn per command ({', '.join(TRAINING_GRAMMARS)};"

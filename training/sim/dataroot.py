@@ -81,7 +81,8 @@ def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_v
                       train_wording: tuple[str, ...] = ("train",)) -> Summary:
     """Write the dataroot; returns a summary. Same arguments, same bytes (any ``workers``).
     ``commands_per_keyframe`` (lo, hi): commands asked of each keyframe, drawn in [lo, hi) (more commands on
-    the same scenes cost almost nothing: the scenes are the expensive part). ``train_wording``: the grammars
+    the same scenes cost almost nothing: the scenes are the expensive part), for the train split; val keeps the
+    default density, so its scenes and commands are those of any other dataroot of the seed. ``train_wording``: the grammars
     (``training.sim.wording.TRAINING_GRAMMARS``) that word the train commands, one drawn per command; val is
     always worded by ``train``, so val numbers stay comparable across dataroots."""
     dataroot = Path(dataroot)
@@ -96,7 +97,8 @@ def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_v
     if not 1 <= lo < hi:
         raise ValueError(f"commands per keyframe must be 1 <= lo < hi, got {commands_per_keyframe}")
     # planning estimate of commands per scene: keyframes x commands asked x share that find a target
-    per_scene = np.mean(SAMPLES_PER_SCENE) * np.mean((lo, hi)) * 0.85
+    density = {"train": (lo, hi), "val": tuple(COMMANDS_PER_SAMPLE)}
+    per_scene = {s: np.mean(SAMPLES_PER_SCENE) * np.mean(d) * 0.85 for s, d in density.items()}
     if dataroot.exists() and not dataroot.is_dir():
         raise NotADirectoryError(f"the output dataroot {dataroot} exists and is not a directory")
     workers = workers or default_workers()
@@ -113,7 +115,7 @@ def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_v
     ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
     if "forkserver" in methods:
         ctx.set_forkserver_preload(["training.sim.generate"])
-    planned = sum(math.ceil(n / per_scene) for n in wanted.values())
+    planned = sum(math.ceil(n / per_scene[s]) for s, n in wanted.items())
     log.info("simulating ~%d scenes (%d train / %d val commands, seed %d) into %s with %d worker(s)",
              planned, n_train, n_val, seed, dataroot, workers)
     bar = tqdm(total=planned, unit="scene", desc="simulating", disable=not progress)
@@ -124,13 +126,13 @@ def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_v
                 missing = n - got[split]
                 if missing <= 0:
                     continue
-                count = max(1, math.ceil(missing / per_scene))
+                count = max(1, math.ceil(missing / per_scene[split]))
                 first = len(results[split])
                 if first + count > len(names[split]):
                     raise ValueError(f"--{split} {n} needs more scenes than the {len(names[split])} nuScenes "
                                      f"{split} scene names; ask for fewer commands")
                 grammars = train_wording if split == "train" else ("train",)
-                jobs += [SceneJob(seed, split, i, names[split][i], (lo, hi), grammars)
+                jobs += [SceneJob(seed, split, i, names[split][i], density[split], grammars)
                          for i in range(first, first + count)]
             if not jobs:
                 break

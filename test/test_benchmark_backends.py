@@ -74,7 +74,8 @@ def test_rounds_interleave_backends_and_take_medians(tmp_path, nuscenes_samples_
         assert len(r["ms_median_rounds"]) == 2 and r["ms_median"] == pytest.approx(sum(r["ms_median_rounds"]) / 2)
     per_round = bench["ratio_rounds"]["thin_pillars_onnxruntime_over_torch"]
     torch_row, ort_row = bench["rows"]
-    assert per_round == pytest.approx([o / t for o, t in zip(ort_row["ms_median_rounds"], torch_row["ms_median_rounds"])])
+    expected = [o / t for o, t in zip(ort_row["ms_median_rounds"], torch_row["ms_median_rounds"])]
+    assert per_round == pytest.approx(expected)
     assert bench["ratios"]["thin_pillars_onnxruntime_over_torch"] == pytest.approx(sum(per_round) / 2)
     order = [line.split(":")[0] for line in out.stderr.splitlines() if line.endswith(" ms")]
     assert order == ["thin_pillars / torch", "thin_pillars / onnxruntime"] * 2  # interleaved

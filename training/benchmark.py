@@ -352,7 +352,8 @@ def run_rows(args, parser: argparse.ArgumentParser) -> dict:
     for r in rows:  # each exported backend against torch eager on the same config, round by round
         if r["backend"] != "torch" and r["name"] in torch_rows:
             key = f"{r['name']}_{r['backend']}_over_torch"
-            ratio_rounds[key] = [a / b for a, b in zip(r["ms_median_rounds"], torch_rows[r["name"]]["ms_median_rounds"])]
+            base = torch_rows[r["name"]]["ms_median_rounds"]
+            ratio_rounds[key] = [a / b for a, b in zip(r["ms_median_rounds"], base)]
             ratios[key] = float(np.median(ratio_rounds[key]))
     # the paper's claim (single shot is cheaper than detect-then-match): first MSSG / GBD pair on one point encoder
     pair = next(((m, g) for m in rows for g in rows if m.get("model_type") == "mssg" and g.get("model_type") == "gbd"

@@ -82,9 +82,9 @@ def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_v
     """Write the dataroot; returns a summary. Same arguments, same bytes (any ``workers``).
     ``commands_per_keyframe`` (lo, hi): commands asked of each keyframe, drawn in [lo, hi) (more commands on
     the same scenes cost almost nothing: the scenes are the expensive part), for the train split; val keeps the
-    default density, so its scenes and commands are those of any other dataroot of the seed. ``train_wording``: the grammars
-    (``training.sim.wording.TRAINING_GRAMMARS``) that word the train commands, one drawn per command; val is
-    always worded by ``train``, so val numbers stay comparable across dataroots."""
+    default density, so it is the val of any other dataroot with the same seed and ``n_val``. ``train_wording``:
+    the grammars (``training.sim.wording.TRAINING_GRAMMARS``) that word the train commands, one drawn per command;
+    val is always worded by ``train``, so val numbers stay comparable across dataroots."""
     dataroot = Path(dataroot)
     if n_train <= 0 or n_val <= 0:
         raise ValueError(f"need positive command counts, got train={n_train} val={n_val}")

@@ -5,8 +5,8 @@ modifier phrases, where the colour goes, action templates and filler. ``TRAIN`` 
 writes. ``HELDOUT`` says the same programs with other templates, other synonyms and another word order (colour
 and ordinal after the noun, modifiers in random order): ``python -m training.sim.reword`` re-words a split with
 it, so AP on it against AP on the original wording measures how grounding holds when the words change and the
-targets do not (issue 14's held-out wording bar). ``PARAPHRASE`` is a second training grammar with its own words (and typos),
-for train-time wording diversity.
+targets do not (issue 14's held-out wording bar). ``PARAPHRASE`` is a second training grammar with its own words
+(and typos), for train-time wording diversity.
 """
 from __future__ import annotations
 

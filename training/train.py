@@ -91,6 +91,12 @@ def epoch_batches(n: int, batch_size: int, epoch: int, seed: int, rank: int = 0,
         ([order.tolist()] if len(order) else [])
 
 
+def under(name: str, prefix: str) -> bool:
+    """Whether parameter ``name`` lies under the module prefix (``text_encoder`` holds ``text_encoder.x``, not
+    ``text_encoder2.x``): the one reading of a prefix for ``train.lr_scale``, ``train.freeze`` and ``--init-only``."""
+    return name == prefix or name.startswith(prefix + ".")
+
+
 def param_groups(model: torch.nn.Module, lr: float, lr_scale: dict | None) -> list[dict]:
     """One group per `train.lr_scale` prefix (e.g. {text_encoder: 0.05}: pretrained BERT layers fine-tuned
     at 1/20 of the lr, so the language features are adapted rather than overwritten), plus the rest at lr."""
@@ -100,7 +106,7 @@ def param_groups(model: torch.nn.Module, lr: float, lr_scale: dict | None) -> li
     for name, param in model.named_parameters():
         if not param.requires_grad:
             continue
-        prefix = next((pre for pre in lr_scale if name == pre or name.startswith(pre + ".")), None)
+        prefix = next((pre for pre in lr_scale if under(name, pre)), None)
         (groups[prefix] if prefix is not None else rest).append(param)
     empty = [pre for pre, params in groups.items() if not params]
     if empty:
@@ -117,7 +123,7 @@ def freeze(model: torch.nn.Module, prefixes) -> int:
     training never uses where the pretraining put them. Returns the number of parameters frozen."""
     frozen = 0
     for prefix in prefixes or []:
-        hits = [p for name, p in model.named_parameters() if name == prefix or name.startswith(prefix + ".")]
+        hits = [p for name, p in model.named_parameters() if under(name, prefix)]
         if not hits:
             raise ValueError(f"train.freeze: no parameters under {prefix!r}")
         for param in hits:
@@ -169,10 +175,6 @@ def init_from(model: torch.nn.Module, model_dir: Path, only=None) -> dict:
     source = load_file(str(path))
     if only:
         prefixes = [str(pre).rstrip(".") for pre in only]
-
-        def under(key: str, prefix: str) -> bool:
-            return key == prefix or key.startswith(prefix + ".")
-
         kept = {k: v for k, v in source.items() if any(under(k, pre) for pre in prefixes)}
         empty = [pre for pre in prefixes if not any(under(k, pre) for k in kept)]
         if empty:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from training.sim.dataroot import DEFAULT_TRAIN, DEFAULT_VAL, generate_dataroot
 from training.sim.generate import COMMANDS_PER_SAMPLE
-from training.sim.wording import TRAINING_GRAMMARS
+from training.sim.wording import DEFAULT_WORDING, TRAINING_GRAMMARS
 
 log = logging.getLogger("training.sim")
 
@@ -53,7 +53,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="commands asked of each train keyframe, drawn in [LO, HI): more commands on the same scenes "
                         "cost almost nothing (the scenes are the expensive part); each target is then re-worded as "
                         "often as needed. Val keeps the default, so it is the same as any other dataroot of the seed")
-    p.add_argument("--train-wording", nargs="+", default=["train"], choices=list(TRAINING_GRAMMARS),
+    p.add_argument("--train-wording", nargs="+", default=list(DEFAULT_WORDING), choices=list(TRAINING_GRAMMARS),
                    metavar="GRAMMAR",
                    help=f"grammars that word the train commands, one drawn per command ({', '.join(TRAINING_GRAMMARS)};"
                         " 'paraphrase' has its own synonyms, templates, word order and typos); val always uses 'train'"

@@ -20,7 +20,7 @@ from typing import Optional
 import numpy as np
 
 from training.classes import to_super_class
-from training.sim.wording import GRAMMARS, word
+from training.sim.wording import DEFAULT_WORDING, GRAMMARS, word
 
 TAGS = ("class", "color", "side", "ordinal", "relation", "size", "far")
 FAR_M = 30.0                        # the ``far`` tag: the referred object is more than 30 m away
@@ -362,7 +362,7 @@ TARGET_WEIGHT = {"car": 1.0, "pedestrian": 1.1, "truck": 1.4, "bus": 1.5, "motor
 
 def make_commands(referable: list[ObjectView], objects: list[ObjectView], n: int,
                   rng: np.random.Generator, taken: Optional[set] = None, wordings: int = 2,
-                  grammars: tuple = ("train",)) -> list[Command]:
+                  grammars: tuple = DEFAULT_WORDING) -> list[Command]:
     """Up to ``n`` commands about the referable objects of one image, each unique in wording.
 
     Distinct targets first; when there are fewer targets than ``n``, further commands re-word a

@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from training.sim import nuscenes_writer as W
 from training.sim.generate import COMMANDS_PER_SAMPLE, SAMPLES_PER_SCENE, SceneJob, SceneResult, simulate_scene
-from training.sim.wording import TRAINING_GRAMMARS
+from training.sim.wording import DEFAULT_WORDING, TRAINING_GRAMMARS
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +78,7 @@ def default_workers() -> int:
 def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_val: int = DEFAULT_VAL,
                       workers: int | None = None, progress: bool = True,
                       commands_per_keyframe: tuple[int, int] = COMMANDS_PER_SAMPLE,
-                      train_wording: tuple[str, ...] = ("train",)) -> Summary:
+                      train_wording: tuple[str, ...] = DEFAULT_WORDING) -> Summary:
     """Write the dataroot; returns a summary. Same arguments, same bytes (any ``workers``).
     ``commands_per_keyframe`` (lo, hi): commands asked of each keyframe, drawn in [lo, hi) (more commands on
     the same scenes cost almost nothing: the scenes are the expensive part), for the train split; val keeps the
@@ -98,6 +98,7 @@ def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_v
         raise ValueError(f"commands per keyframe must be 1 <= lo < hi, got {commands_per_keyframe}")
     # planning estimate of commands per scene: keyframes x commands asked x share that find a target
     density = {"train": (lo, hi), "val": tuple(COMMANDS_PER_SAMPLE)}
+    wording = {"train": train_wording, "val": DEFAULT_WORDING}
     per_scene = {s: np.mean(SAMPLES_PER_SCENE) * np.mean(d) * 0.85 for s, d in density.items()}
     if dataroot.exists() and not dataroot.is_dir():
         raise NotADirectoryError(f"the output dataroot {dataroot} exists and is not a directory")
@@ -131,8 +132,7 @@ def generate_dataroot(dataroot, seed: int = 0, n_train: int = DEFAULT_TRAIN, n_v
                 if first + count > len(names[split]):
                     raise ValueError(f"--{split} {n} needs more scenes than the {len(names[split])} nuScenes "
                                      f"{split} scene names; ask for fewer commands")
-                grammars = train_wording if split == "train" else ("train",)
-                jobs += [SceneJob(seed, split, i, names[split][i], density[split], grammars)
+                jobs += [SceneJob(seed, split, i, names[split][i], density[split], wording[split])
                          for i in range(first, first + count)]
             if not jobs:
                 break

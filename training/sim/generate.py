@@ -24,6 +24,7 @@ from training.sim.commands import ObjectView, make_commands
 from training.sim.lidar import simulate_sweep
 from training.sim.raycast import Primitives
 from training.sim.scene import LOCATIONS, Scene, generate_scene
+from training.sim.wording import DEFAULT_WORDING
 
 SAMPLES_PER_SCENE = (10, 15)       # keyframes per scene, [lo, hi)
 COMMANDS_PER_SAMPLE = (3, 7)       # commands asked of each keyframe, [lo, hi)
@@ -45,7 +46,7 @@ class SceneJob:
     index: int          # position among the split's scenes
     name: str           # a real nuScenes scene name of that split
     commands_per_sample: tuple = COMMANDS_PER_SAMPLE  # commands asked of each keyframe, [lo, hi)
-    grammars: tuple = ("train",)  # the wordings' grammars (training.sim.wording), one drawn per command
+    grammars: tuple = DEFAULT_WORDING  # the wordings' grammars (training.sim.wording), one drawn per command
 
 
 @dataclass
@@ -266,7 +267,7 @@ def simulate_scene(job: SceneJob, dataroot: Path) -> SceneResult:
                 box_token=c.target.token, command_token=cmd_token, **{"2d_box": _box_2d(corners, K)},
                 t2c_img="", tags=c.tags))
             meta_cmd[cmd_token] = {"program": c.program.to_dict()}
-            if job.grammars != ("train",):  # the default wording keeps the sidecar as it was
+            if job.grammars != DEFAULT_WORDING:  # the default wording keeps the sidecar as it was
                 meta_cmd[cmd_token]["grammar"] = c.grammar
 
     # --- instances and annotation chains --------------------------------------------------------

@@ -255,6 +255,7 @@ PARAPHRASE = Grammar(
 )
 GRAMMARS = {"train": TRAIN, "paraphrase": PARAPHRASE, "heldout": HELDOUT}
 TRAINING_GRAMMARS = ("train", "paraphrase")   # HELDOUT is for evaluation only
+DEFAULT_WORDING = ("train",)                  # the simulator's wording unless told otherwise (val's always)
 
 
 def noun_phrase(p, rng: np.random.Generator, grammar: Grammar = TRAIN, determiner: Optional[str] = None) -> str:

@@ -80,6 +80,9 @@ def exportable(config: dict) -> None:
     if model.get("image_encoder") is not None or model.get("attributes") is not None:
         raise ExportError("MSSG + Img (model.image_encoder / model.attributes) is not exported yet: the image "
                           "branch and its pseudo-cube lifting run only with backend torch")
+    if (model.get("fusion") or {}).get("word_attention"):
+        raise ExportError("model.fusion.word_attention is not exported yet: the frame graph takes the command "
+                          "vector only, not its token features; use backend torch")
     # model.aux_detection is a train-only head that predict never runs: exported without it
     text = (model.get("text_encoder") or {}).get("type")
     if text == "gru":

@@ -14,6 +14,12 @@ Convolutions and window attention are translation invariant, so without them the
 ``late`` (false, the paper): MSSG runs its WSA blocks on ``g(f_bev)`` before the text product instead of after
 it, so the context blocks run once per cloud and only the product and the head run per command (with grouped
 batches, many commands of a keyframe for little more than the cost of one; not in the paper).
+``word_attention`` (0, the paper: off; else the key width, e.g. 32): each cell attends over the command's tokens
+(query from the cell's ``g`` features, keys and values from the token features, padding masked) and adds the
+result to the command vector before the product, so the gate can differ per cell: "left of the bus" can weigh
+"left" and "bus" where they matter instead of one [CLS] vector everywhere (LidaRefer's word-level
+cross-attention; not in the paper). The value projection starts at zero, so training starts from the paper's
+fusion.
 """
 from __future__ import annotations
 
@@ -42,9 +48,11 @@ def bev_coordinates(origin: Sequence[float], cell_size: Sequence[float], shape: 
 class TextBEVFusion(nn.Module):
     def __init__(self, bev_channels: Sequence[int], text_channels: int, channels: int = 128, bev_merge: str = "concat",
                  bev_coords: bool = False, grid: tuple[Sequence[float], Sequence[float]] | None = None,
-                 late: bool = False):
+                 late: bool = False, word_attention: int = 0):
         super().__init__()
         self.late = bool(late)
+        if int(word_attention) < 0:
+            raise ValueError(f"model.fusion.word_attention must be 0 (off) or a key width > 0, got {word_attention}")
         if bev_coords and grid is None:
             raise ValueError("model.fusion.bev_coords needs the BEV grid (origin, cell size) of the model")
         self.grid = (tuple(grid[0]), tuple(grid[1])) if bev_coords else None
@@ -61,13 +69,32 @@ class TextBEVFusion(nn.Module):
                                       nn.BatchNorm2d(channels, eps=1e-3), nn.ReLU())
         self.text_proj = nn.Linear(text_channels, channels, bias=False)  # W_t
         self.out_channels = int(channels)
+        self.word_attention = int(word_attention)
+        if self.word_attention:
+            self.word_query = nn.Conv2d(channels, self.word_attention, 1)
+            self.word_key = nn.Linear(text_channels, self.word_attention)
+            self.word_value = nn.Linear(text_channels, channels, bias=False)
+            nn.init.zeros_(self.word_value.weight)
 
-    def forward(self, bev_maps: Sequence[torch.Tensor], text: torch.Tensor) -> torch.Tensor:
-        return self.modulate(self.project(bev_maps), text)
+    def forward(self, bev_maps: Sequence[torch.Tensor], text: torch.Tensor, tokens: torch.Tensor | None = None,
+                token_mask: torch.Tensor | None = None) -> torch.Tensor:
+        return self.modulate(self.project(bev_maps), text, tokens, token_mask)
 
-    def modulate(self, bev: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
-        """``(f_text W_t) * bev``: the language part, one row of ``text`` per map of ``bev``."""
-        return self.text_proj(text)[:, :, None, None] * bev
+    def modulate(self, bev: torch.Tensor, text: torch.Tensor, tokens: torch.Tensor | None = None,
+                 token_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """``(f_text W_t) * bev``: the language part, one row of ``text`` per map of ``bev``; with
+        ``word_attention``, + each cell's attention read of ``tokens`` (B, T, C_text), ``token_mask`` (B, T)."""
+        gate = self.text_proj(text)[:, :, None, None]
+        if not self.word_attention:
+            return gate * bev
+        if tokens is None or token_mask is None:
+            raise ValueError("model.fusion.word_attention needs the command's token features and mask")
+        b, c, h, w = bev.shape
+        query = self.word_query(bev).flatten(2).transpose(1, 2)  # (B, HW, d)
+        scores = query @ self.word_key(tokens).transpose(1, 2) * self.word_attention ** -0.5  # (B, HW, T)
+        scores = scores.masked_fill(~token_mask[:, None, :], float("-inf"))
+        read = torch.softmax(scores, dim=2) @ self.word_value(tokens)  # (B, HW, C)
+        return (gate + read.transpose(1, 2).reshape(b, c, h, w)) * bev
 
     def project(self, bev_maps: Sequence[torch.Tensor]) -> torch.Tensor:
         """``g``: merge the BEV maps (+ the cells' coordinates) and project them; command-free."""

@@ -94,14 +94,15 @@ class MSSG(nn.Module):
         aux = {}
         if self.aux_detection is not None and self.training:
             aux = self.aux_detection(torch.cat(bev_maps, dim=1))
-        per_cmd = [per_command(m, cloud_index) for m in bev_maps]
         if self.fusion.late:  # the WSA context runs once per cloud, the language multiplies in after it
             context = self.wsa(self.fusion.project(bev_maps))
-            outputs = self.head(self.fusion.modulate(per_command(context, cloud_index), text.pooled))
+            outputs = self.head(self.fusion.modulate(per_command(context, cloud_index), text.pooled, text.tokens,
+                                                     text.mask))
         else:  # the paper: fusion, then WSA on the language-conditioned map, per command
-            outputs = self.head(self.wsa(self.fusion(per_cmd, text.pooled)))
+            outputs = self.head(self.wsa(self.fusion([per_command(m, cloud_index) for m in bev_maps], text.pooled,
+                                                     text.tokens, text.mask)))
         if self.attributes is not None:
-            attributes = self.attributes(per_cmd[-1], text.tokens, text.mask)
+            attributes = self.attributes(per_command(bev_maps[-1], cloud_index), text.tokens, text.mask)
             outputs["heatmap"] = outputs["heatmap"] + attributes.pop("attr_score").to(outputs["heatmap"].dtype)
             outputs.update(attributes)
         outputs.update(aux)

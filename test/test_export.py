@@ -275,6 +275,10 @@ def test_voxelnet_gbd_and_image_checkpoints_are_refused_with_the_reason(tmp_path
     gru["model"]["text_encoder"] = {"type": "gru"}
     with pytest.raises(ExportError, match="Bi-GRU"):
         exportable(gru)
+    attention = load_config("mssg_late_sim.yaml")
+    attention["model"]["fusion"]["word_attention"] = 32
+    with pytest.raises(ExportError, match="token features"):
+        exportable(attention)
     with pytest.raises(Exception, match="exported folder"):
         load_backend(tmp_path / "nothing-here", "onnxruntime")
 

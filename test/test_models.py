@@ -16,7 +16,7 @@ from models.heads import CenterGridCoder
 from models.point_encoders import Voxelizer, build_point_encoder
 from models.wsa import WindowAttention
 from training.checkpoint import build_model
-from training.losses import GroundingLoss, masked_softmax_nll, sample_location_mask
+from training.losses import GroundingLoss, gaussian_cell_target, masked_softmax_nll, sample_location_mask
 
 torch.set_num_threads(2)
 
@@ -217,6 +217,27 @@ def test_grounding_loss_equals_hand_computation():
     assert loss["num_skipped"].item() == 0
 
 
+def test_soft_target_is_one_hot_in_the_limit_and_rewards_the_gt_cells_neighbours():
+    coder = CenterGridCoder([-10, 0, -3, 10, 20, 3], [1.0, 1.0])
+    gt = torch.tensor([[1.3, 5.6, 0, 2, 4, 1.5, 0.3], [-4.2, 12.1, 0, 2, 4, 1.5, -1.0]])
+    torch.manual_seed(0)
+    maps = {"heatmap": torch.randn(2, 1, 20, 20), **{k: torch.rand(2, c, 20, 20) for k, c in
+                                                    {"offset": 2, "z": 1, "size": 3, "rot": 2}.items()}}
+    one_hot, sharp, soft = (GroundingLoss(gamma=1.0, target_sigma=s).train() for s in (0.0, 0.05, 1.0))
+    torch.testing.assert_close(sharp(maps, gt, coder)["loss_conf"], one_hot(maps, gt, coder)["loss_conf"])
+    targets = coder.encode(gt, (20, 20))
+    weights = gaussian_cell_target(targets["index"], targets["offset"], (20, 20), 1.0)
+    assert weights.argmax(1).tolist() == targets["index"].tolist() and weights.max() <= 1.0
+    neighbour = maps["heatmap"].clone()
+    row, col = divmod(int(targets["index"][0]), 20)
+    neighbour[0, 0, row, col + 1] += 3.0  # more confidence one cell beside the GT centre, on the same object
+    raised = {**maps, "heatmap": neighbour}
+    assert soft(raised, gt, coder)["loss_conf"] < soft(maps, gt, coder)["loss_conf"]
+    assert one_hot(raised, gt, coder)["loss_conf"] > one_hot(maps, gt, coder)["loss_conf"]
+    with pytest.raises(ValueError, match="target_sigma"):
+        GroundingLoss(target_sigma=-1.0)
+
+
 def test_location_mask_keeps_target_and_about_gamma_of_the_rest():
     generator = torch.Generator().manual_seed(0)
     target = torch.tensor([3, 99_999, 512])
@@ -325,6 +346,32 @@ def test_gradients_reach_every_parameter(encoders):
     no_grad = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert no_grad == []
     assert all(torch.isfinite(p.grad).all() for p in model.parameters())
+
+
+def test_word_attention_starts_as_the_product_and_reads_only_real_tokens():
+    """model.fusion.word_attention: at init (zero value projection) the paper's product; once the values move,
+    the gate differs per cell, and padding tokens change nothing."""
+    torch.manual_seed(0)
+    model = build_model(small_config(fusion={"channels": 32, "word_attention": 8})).train()
+    fusion = model.fusion
+    bev = torch.rand(2, 32, 6, 5)
+    text = model.text_encoder.encode(["the car on the left", "park behind the big truck please"])
+    product = fusion.text_proj(text.pooled)[:, :, None, None] * bev
+    torch.testing.assert_close(fusion.modulate(bev, text.pooled, text.tokens, text.mask), product)
+    fusion.modulate(bev, text.pooled, text.tokens, text.mask).square().sum().backward()
+    assert fusion.word_value.weight.grad.abs().sum() > 0
+    with torch.no_grad():
+        fusion.word_value.weight.normal_()
+    out = fusion.modulate(bev, text.pooled, text.tokens, text.mask)
+    gate = out / bev
+    assert not torch.allclose(gate[0, :, 0, 0], gate[0, :, 3, 2])  # a per-cell gate, not one vector
+    padded_tokens = torch.cat([text.tokens, torch.randn(2, 3, text.tokens.shape[2]) * 100], dim=1)
+    padded_mask = torch.cat([text.mask, torch.zeros(2, 3, dtype=torch.bool)], dim=1)
+    torch.testing.assert_close(fusion.modulate(bev, text.pooled, padded_tokens, padded_mask), out)
+    with pytest.raises(ValueError, match="token features"):
+        fusion.modulate(bev, text.pooled)
+    with pytest.raises(ValueError, match="word_attention"):
+        build_model(small_config(fusion={"channels": 32, "word_attention": -1}))
 
 
 # ---------------------------------------------------------------------------------------------- learning

@@ -16,7 +16,9 @@
   name one.
 
 Keys (``model.loss``): ``gamma`` (0.4), ``reg_weight`` (0.25), ``code_weights`` (optional per-part
-weights, e.g. {offset: 1, z: 1, size: 1, rot: 1}), ``attribute_weight`` (1.0).
+weights, e.g. {offset: 1, z: 1, size: 1, rot: 1}), ``attribute_weight`` (1.0), ``target_sigma`` (0: the paper's
+one-hot target; > 0, in cells: a Gaussian around the GT centre, normalised over the kept cells, so the
+neighbours of the right cell on the right object are not pushed down as negatives; training only).
 
 Also here: the CenterPoint detector's loss (:class:`DetectionLoss`: Gaussian heatmap targets, focal
 loss, L1 at every object's centre) and the GBD matching loss (:class:`GBDLoss`).
@@ -47,6 +49,18 @@ def sample_location_mask(num_locations: int, target_index: torch.Tensor, gamma: 
     return mask
 
 
+def gaussian_cell_target(target_index: torch.Tensor, offset: torch.Tensor, grid_shape, sigma: float) -> torch.Tensor:
+    """(B, H*W) weights exp(-d^2 / 2 sigma^2) of each cell centre's distance d (cells) to the GT centre, the GT cell
+    1.0 at most: the soft confidence target of ``model.loss.target_sigma``."""
+    h, w = int(grid_shape[0]), int(grid_shape[1])
+    centre_x = (target_index % w).float() + offset[:, 0]
+    centre_y = torch.div(target_index, w, rounding_mode="floor").float() + offset[:, 1]
+    xs = torch.arange(w, device=offset.device, dtype=torch.float32) + 0.5
+    ys = torch.arange(h, device=offset.device, dtype=torch.float32) + 0.5
+    d2 = (ys[None, :, None] - centre_y[:, None, None]) ** 2 + (xs[None, None, :] - centre_x[:, None, None]) ** 2
+    return torch.exp(-d2 / (2.0 * sigma ** 2)).flatten(1)
+
+
 def masked_softmax_nll(logits: torch.Tensor, mask: torch.Tensor, target_index: torch.Tensor) -> torch.Tensor:
     """-log p(target) with p = b exp(h) / sum(b exp(h)) over the kept locations: (B, L) -> (B,)."""
     masked = logits.float().masked_fill(~mask, float("-inf"))
@@ -56,8 +70,11 @@ def masked_softmax_nll(logits: torch.Tensor, mask: torch.Tensor, target_index: t
 
 class GroundingLoss(nn.Module):
     def __init__(self, gamma: float = 0.4, reg_weight: float = 0.25, code_weights: Optional[dict] = None,
-                 attribute_weight: float = 1.0):
+                 attribute_weight: float = 1.0, target_sigma: float = 0.0):
         super().__init__()
+        if target_sigma < 0:
+            raise ValueError(f"model.loss.target_sigma must be >= 0 (0: the paper's one-hot target), got {target_sigma}")
+        self.target_sigma = float(target_sigma)
         if not 0.0 < gamma <= 1.0:
             raise ValueError(f"model.loss.gamma must be in (0, 1], got {gamma}")
         unknown = set(code_weights or {}) - set(REGRESSION_CHANNELS)
@@ -99,7 +116,14 @@ class GroundingLoss(nn.Module):
         gamma = self.gamma if self.training else 1.0
         mask = sample_location_mask(logits.shape[1], index, gamma) if gamma < 1.0 else torch.ones_like(
             logits, dtype=torch.bool)
-        loss_conf = masked_softmax_nll(logits, mask, index).mean()
+        if self.target_sigma > 0 and self.training:  # soft target: the GT cell's neighbours are not negatives
+            soft = gaussian_cell_target(index, targets["offset"][valid], outputs["heatmap"].shape[-2:],
+                                        self.target_sigma) * mask
+            soft = soft / soft.sum(1, keepdim=True)
+            log_p = torch.log_softmax(logits.float().masked_fill(~mask, float("-inf")), dim=1)
+            loss_conf = -(soft * log_p.masked_fill(~mask, 0.0)).sum(1).mean()
+        else:
+            loss_conf = masked_softmax_nll(logits, mask, index).mean()
         predicted = CenterGridCoder.gather({k: outputs[k][valid] for k in REGRESSION_CHANNELS}, index)
         parts = {}
         for name in REGRESSION_CHANNELS:

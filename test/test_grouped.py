@@ -202,12 +202,17 @@ def test_gbd_grouped_batch_gives_the_per_command_outputs():
     torch.testing.assert_close(model.predict(grouped)["boxes"], model.predict(flat)["boxes"])
 
 
-def test_late_fusion_grouped_batch_gives_the_per_command_outputs():
-    """model.fusion.late: WSA before the text product, once per cloud; grouped == per command still."""
+@pytest.mark.parametrize("word_attention", [0, 8])
+def test_late_fusion_grouped_batch_gives_the_per_command_outputs(word_attention):
+    """model.fusion.late: WSA before the text product, once per cloud; grouped == per command still (also with
+    the cells' attention over the tokens, whose padding differs between the two layouts)."""
     torch.manual_seed(0)
     cfg = config(image=True)
-    cfg["model"]["fusion"]["late"] = True
+    cfg["model"]["fusion"].update(late=True, word_attention=word_attention)
     model = build_model(cfg).eval()
+    if word_attention:
+        with torch.no_grad():
+            model.fusion.word_value.weight.normal_()  # (zero at init: the read would vanish)
     groups = clouds(image=True)
     grouped, flat = collate_grouped(groups), collate([s for g in groups for s in g])
     out_g, out_f = model(grouped), model(flat)

@@ -6,14 +6,20 @@
 # Measured at 928 steps on a 2,000-command dev dataroot of another seed (BEV AP@A): late fusion alone 26.4 on the
 # default 2,000 train commands; with the aux head and 4x the scenes (the quick start simulates --train 8000) 31.4,
 # +3.9 ± 1.0 over the same without the aux head. mssg_sim.yaml is the paper's order (no aux head).
+# - model.fusion.word_attention + model.loss.target_sigma: each cell reads the command's tokens, and the GT cell's
+#   neighbours are not negatives; at the main job's 2,067 steps on its data, held out (seed 11) +8.1 ± 1.2 BEV AP@A
+#   (36.6 -> 44.7) for 1.12x the CPU per step. Both 0 = the paper's fusion and target.
 _base_: mssg_sim.yaml
 data:
   all_boxes: true       # every annotated object of the keyframe, for model.aux_detection
 model:
   fusion:
     late: true
+    word_attention: 32  # key width of the cells' attention over the command's tokens (0: off, the paper)
   aux_detection:
     weight: 1.0
+  loss:
+    target_sigma: 1.0   # Gaussian confidence target, in cells (0: the paper's one-hot GT cell)
 train:
   group_by_keyframe: true
   batch_size: 2         # keyframes per step, each with all its commands (~4.3 on the default dataroot)

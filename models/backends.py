@@ -253,8 +253,10 @@ class ExportedBackend:
         if batch.get("images") is not None:
             pass  # exported graphs have no image branch (models.export refuses such checkpoints)
         points, commands, cloud_index = grounding_inputs(batch)
-        pooled = np.asarray(text.pooled.detach().cpu() if hasattr(text.pooled, "detach") else text.pooled,
-                            dtype=np.float32)
+        pooled = _numpy(text.pooled, np.float32)
+        words = "text_tokens" in self.manifest["graphs"]["frame"]["inputs"]  # model.fusion.word_attention
+        if words:
+            tokens, token_mask = _numpy(text.tokens, np.float32), _numpy(text.mask, bool)
         if pooled.shape[0] != len(commands):
             raise ValueError(f"text features have {pooled.shape[0]} rows for {len(commands)} commands")
         index = np.arange(len(commands)) if cloud_index is None else cloud_index.cpu().numpy()
@@ -265,14 +267,23 @@ class ExportedBackend:
                 continue
             cloud = cloud.detach().cpu().numpy() if hasattr(cloud, "detach") else np.asarray(cloud)
             voxels, mask, coords = self.voxelizer(cloud)
+            inputs = {"voxels": voxels, "voxel_mask": mask, "voxel_coords": coords,
+                      "text_pooled": np.ascontiguousarray(pooled[rows])}
+            if words:
+                inputs["text_tokens"] = np.ascontiguousarray(tokens[rows])
+                inputs["text_mask"] = np.ascontiguousarray(token_mask[rows])
             with self._frame_lock:
-                outputs = self._run(self._frame, {"voxels": voxels, "voxel_mask": mask, "voxel_coords": coords,
-                                                  "text_pooled": np.ascontiguousarray(pooled[rows])})
+                outputs = self._run(self._frame, inputs)
             for j, row in enumerate(rows):
                 parts[row] = [o[j] for o in outputs]
         from models.export import HEAD_OUTPUTS
 
         return {name: torch.from_numpy(np.stack([p[k] for p in parts])) for k, name in enumerate(HEAD_OUTPUTS)}
+
+
+def _numpy(value, dtype) -> np.ndarray:
+    """A torch tensor or numpy array -> numpy of ``dtype`` (text features come from either encoder)."""
+    return np.asarray(value.detach().cpu() if hasattr(value, "detach") else value, dtype=dtype)
 
 
 class OnnxRuntimeBackend(ExportedBackend):
@@ -309,10 +320,12 @@ class OnnxRuntimeBackend(ExportedBackend):
 class OpenVINOBackend(ExportedBackend):
     """OpenVINO CPU in f32. The frame graph is compiled for static shapes, the pillar count padded up to a power of
     two (>= 256) with padding pillars (which land on the canvas row the graph drops): 20-25 % faster than its
-    dynamic-shape compile on the lite config; each new (pillars, commands) bucket compiles once (~0.5 s)."""
+    dynamic-shape compile on the lite config; each new (pillars, commands, token bucket) shape compiles once
+    (~0.5 s)."""
 
     name = "openvino"
     MIN_PILLAR_BUCKET = 256
+    WORD_BUCKET = 16
 
     def _compile(self, model, what: str):
         config = {"INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": "1"}
@@ -339,8 +352,9 @@ class OpenVINOBackend(ExportedBackend):
         if graph["dynamic"] is not None:  # the text graph (dynamic token count)
             compiled, request = graph["dynamic"]
         else:
-            inputs = self._pad_pillars(inputs)
-            key = (len(inputs["voxels"]), len(inputs["text_pooled"]))
+            inputs = self._pad_words(self._pad_pillars(inputs))
+            key = (len(inputs["voxels"]), len(inputs["text_pooled"]),
+                   inputs["text_tokens"].shape[1] if "text_tokens" in inputs else 0)
             if key not in graph["static"]:
                 model = self._core.read_model(str(graph["path"]))
                 model.reshape({name: list(value.shape) for name, value in inputs.items()})
@@ -348,6 +362,18 @@ class OpenVINOBackend(ExportedBackend):
             compiled, request = graph["static"][key]
         request.infer(inputs)
         return [np.array(request.get_output_tensor(i).data) for i in range(len(compiled.outputs))]  # copies
+
+    def _pad_words(self, inputs: dict) -> dict:
+        """Word attention's token axis padded up to a multiple of WORD_BUCKET (masked tokens: exact), so commands
+        of similar length share one compiled shape."""
+        if "text_tokens" not in inputs:
+            return inputs
+        tokens, mask = inputs["text_tokens"], inputs["text_mask"]
+        pad = (-tokens.shape[1]) % self.WORD_BUCKET
+        if not pad:
+            return inputs
+        return {**inputs, "text_tokens": np.pad(tokens, ((0, 0), (0, pad), (0, 0))),
+                "text_mask": np.pad(mask, ((0, 0), (0, pad)))}
 
     def _pad_pillars(self, inputs: dict) -> dict:
         pillars = len(inputs["voxels"])

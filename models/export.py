@@ -18,7 +18,9 @@ What runs where (the exported backends, ``models.backends``):
   ``voxel_coords`` and ``text_pooled`` (B, C) -> pillar feature net (offsets to the pillar mean and
   centre, linear + BN + ReLU, masked max), scatter to the BEV canvas, BEV backbone, fusion, WSA, head:
   ``heatmap`` (B, 1, H, W) logits, ``offset``, ``z``, ``size``, ``rot`` (the maps of ``MSSG.forward``).
-  B commands share the cloud (the text vector broadcasts over the one BEV map).
+  B commands share the cloud (the text vector broadcasts over the one BEV map). With
+  ``model.fusion.word_attention`` it also takes the text graph's ``text_tokens`` (B, W, C) and ``text_mask``
+  (B, W) bool (W dynamic; the commands' tokens zero-padded to the longest, the padding masked).
 - **Decoding** (torch, ``CenterGridCoder.decode_grounding``), after the graph and shared with the torch
   backend, so a heatmap prior (``logit_bonus``) applies to every backend alike.
 
@@ -49,6 +51,12 @@ EXPORT_VERSION = 1
 FORMATS = ("onnx", "openvino")
 OPSET = 18
 FRAME_INPUTS = ("voxels", "voxel_mask", "voxel_coords", "text_pooled")
+FRAME_WORD_INPUTS = ("text_tokens", "text_mask")  # also, with model.fusion.word_attention
+
+
+def frame_word_inputs(config: dict) -> tuple:
+    """The frame graph's token inputs for ``config``: FRAME_WORD_INPUTS with word attention, else none."""
+    return FRAME_WORD_INPUTS if ((config.get("model") or {}).get("fusion") or {}).get("word_attention") else ()
 TEXT_INPUTS = ("input_ids", "attention_mask")
 TEXT_OUTPUTS = ("text_pooled", "text_tokens", "text_mask")
 HEAD_OUTPUTS = ("heatmap", "offset", "z", "size", "rot")
@@ -80,9 +88,6 @@ def exportable(config: dict) -> None:
     if model.get("image_encoder") is not None or model.get("attributes") is not None:
         raise ExportError("MSSG + Img (model.image_encoder / model.attributes) is not exported yet: the image "
                           "branch and its pseudo-cube lifting run only with backend torch")
-    if (model.get("fusion") or {}).get("word_attention"):
-        raise ExportError("model.fusion.word_attention is not exported yet: the frame graph takes the command "
-                          "vector only, not its token features; use backend torch")
     # model.aux_detection is a train-only head that predict never runs: exported without it
     text = (model.get("text_encoder") or {}).get("type")
     if text == "gru":
@@ -201,7 +206,7 @@ def _graph_modules():
             self.register_buffer("range_min", voxelizer.range_min.clone(), persistent=False)
             self.register_buffer("voxel", voxelizer.voxel.clone(), persistent=False)
 
-        def forward(self, voxels, voxel_mask, voxel_coords, text_pooled):
+        def forward(self, voxels, voxel_mask, voxel_coords, text_pooled, text_tokens=None, text_mask=None):
             # voxels (P, Np, F), voxel_mask (P, Np), voxel_coords (P, 2) (row, col; row ny = the padding pillar)
             xyz = voxels[:, :, :3]
             mask = voxel_mask.unsqueeze(2)
@@ -225,10 +230,11 @@ def _graph_modules():
             canvas = canvas.index_put((flat,), pooled)
             bev = canvas[: self.ny * self.nx].reshape(1, self.ny, self.nx, -1).permute(0, 3, 1, 2)
             bev = self.bev_backbone(bev)
+            words = (text_tokens, text_mask)  # (None, None) unless model.fusion.word_attention
             if getattr(self.fusion, "late", False):  # WSA on the command-free map, the text product after it
-                maps = self.head(self.fusion.modulate(self.wsa(self.fusion.project([bev])), text_pooled))
+                maps = self.head(self.fusion.modulate(self.wsa(self.fusion.project([bev])), text_pooled, *words))
             else:
-                maps = self.head(self.wsa(self.fusion([bev], text_pooled)))
+                maps = self.head(self.wsa(self.fusion([bev], text_pooled, *words)))
             return tuple(maps[name] for name in HEAD_OUTPUTS)
 
     return TextGraph, FrameGraph
@@ -315,7 +321,10 @@ def export_model(model, config: dict, out_dir, fmt: str = "onnx", source: Option
     text_graph, frame_graph = TextGraph(model.text_encoder), FrameGraph(model)
     frame_inputs, text_inputs = _example_inputs(model)
     with torch.no_grad():  # two commands on the cloud, so the command axis is not taken for a broadcast 1
-        pooled = text_graph(**text_inputs)[0].repeat(2, 1).contiguous()
+        pooled, token_states, token_mask = text_graph(**text_inputs)
+        pooled = pooled.repeat(2, 1).contiguous()
+    words = frame_word_inputs(config)
+    word_args = (token_states.repeat(2, 1, 1).contiguous(), token_mask.repeat(2, 1).contiguous()) if words else ()
     onnx_dir = out_dir if fmt == "onnx" else Path(tempfile.mkdtemp(prefix="onnx-", dir=out_dir))
     # the text graph runs once per command (B = 1, unpadded); T up to BERT's position table
     positions = getattr(getattr(getattr(model.text_encoder, "bert", None), "config", None), "max_position_embeddings",
@@ -324,10 +333,13 @@ def export_model(model, config: dict, out_dir, fmt: str = "onnx", source: Option
         Dim("pillars", min=1, max=1 << 22)
     _onnx_export(text_graph, (text_inputs["input_ids"], text_inputs["attention_mask"]), TEXT_INPUTS, TEXT_OUTPUTS,
                  {"input_ids": {1: tokens}, "attention_mask": {1: tokens}}, onnx_dir / "text.onnx")
+    word_dims = {"text_tokens": {0: commands, 1: Dim("words", min=2, max=int(positions))}} if words else {}
+    if words:
+        word_dims["text_mask"] = dict(word_dims["text_tokens"])
     _onnx_export(frame_graph, (frame_inputs["voxels"], frame_inputs["voxel_mask"], frame_inputs["voxel_coords"],
-                               pooled), FRAME_INPUTS, HEAD_OUTPUTS,
+                               pooled, *word_args), FRAME_INPUTS + words, HEAD_OUTPUTS,
                  {"voxels": {0: pillars}, "voxel_mask": {0: pillars}, "voxel_coords": {0: pillars},
-                  "text_pooled": {0: commands}}, onnx_dir / "frame.onnx")
+                  "text_pooled": {0: commands}, **word_dims}, onnx_dir / "frame.onnx")
     versions = {"torch": torch.__version__}
     import onnx
 
@@ -340,7 +352,7 @@ def export_model(model, config: dict, out_dir, fmt: str = "onnx", source: Option
     tokenizer_file = _save_tokenizer(model.tokenizer, out_dir)
     ny, nx = model.point_encoder.bev_shape
     with torch.no_grad():
-        head = frame_graph(*frame_inputs.values(), pooled)
+        head = frame_graph(*frame_inputs.values(), pooled, *word_args)
     text_channels, point_features = int(pooled.shape[1]), int(frame_inputs["voxels"].shape[2])
     manifest = {
         "export_version": EXPORT_VERSION,
@@ -357,7 +369,9 @@ def export_model(model, config: dict, out_dir, fmt: str = "onnx", source: Option
                                                  "float32"),
                                  "voxel_mask": _spec(["pillars", voxelizer.max_points_per_voxel], "float32"),
                                  "voxel_coords": _spec(["pillars", 2], "int64"),
-                                 "text_pooled": _spec(["commands", text_channels], "float32")},
+                                 "text_pooled": _spec(["commands", text_channels], "float32"),
+                                 **({"text_tokens": _spec(["commands", "words", text_channels], "float32"),
+                                     "text_mask": _spec(["commands", "words"], "bool")} if words else {})},
                       "outputs": {name: _spec(["commands", *map(int, t.shape[1:])], "float32")
                                   for name, t in zip(HEAD_OUTPUTS, head)}},
         },

@@ -89,12 +89,12 @@ class TextBEVFusion(nn.Module):
             return gate * bev
         if tokens is None or token_mask is None:
             raise ValueError("model.fusion.word_attention needs the command's token features and mask")
-        b, c, h, w = bev.shape
+        c, h, w = bev.shape[1:]
         query = self.word_query(bev).flatten(2).transpose(1, 2)  # (B, HW, d)
         scores = query @ self.word_key(tokens).transpose(1, 2) * self.word_attention ** -0.5  # (B, HW, T)
         scores = scores.masked_fill(~token_mask[:, None, :], float("-inf"))
         read = torch.softmax(scores, dim=2) @ self.word_value(tokens)  # (B, HW, C)
-        return (gate + read.transpose(1, 2).reshape(b, c, h, w)) * bev
+        return (gate + read.transpose(1, 2).reshape(read.shape[0], c, h, w)) * bev  # (one map may serve B)
 
     def project(self, bev_maps: Sequence[torch.Tensor]) -> torch.Tensor:
         """``g``: merge the BEV maps (+ the cells' coordinates) and project them; command-free."""

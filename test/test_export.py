@@ -29,13 +29,14 @@ from models.text_encoders import TextFeatures  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 SWEEP = "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
 STEPS = 120
-# mssg_sim.yaml's grid and bev_coords, thinner: 1 m pillars, 1 BERT layer, 1 WSA block
+# mssg_sim.yaml's grid and bev_coords, thinner: 1 m pillars, 1 BERT layer, 1 WSA block; word attention on, so the
+# frame graph's token inputs are covered too (the main job's mssg_late_sim has it)
 TINY_OVERRIDES = {
     "point_encoder": {"voxel_size": [1.0, 1.0, 8.0], "num_filters": [16]},
     "bev_backbone": {"layer_nums": [1, 1], "layer_strides": [1, 2], "num_filters": [16, 32],
                      "upsample_strides": [1, 2], "num_upsample_filters": [16, 16]},
     "text_encoder": {"num_layers": 1},
-    "fusion": {"channels": 32},
+    "fusion": {"channels": 32, "word_attention": 8},
     "wsa": {"num_blocks": 1, "num_heads": 2, "window_size": 8},
     "head": {"head_channels": 16},
 }
@@ -187,7 +188,8 @@ def test_manifest_describes_the_graphs(exported, trained):
     manifest = read_manifest(exported["onnx"])
     assert manifest["format"] == "onnx" and manifest["config"]["model"] == trained[1]["model"]
     frame = manifest["graphs"]["frame"]
-    assert list(frame["inputs"]) == ["voxels", "voxel_mask", "voxel_coords", "text_pooled"]
+    assert list(frame["inputs"]) == ["voxels", "voxel_mask", "voxel_coords", "text_pooled", "text_tokens", "text_mask"]
+    assert frame["inputs"]["text_tokens"]["shape"][:2] == ["commands", "words"]  # word attention's token inputs
     assert frame["inputs"]["voxels"]["shape"][0] == "pillars"  # the point count is dynamic
     assert list(frame["outputs"]) == ["heatmap", "offset", "z", "size", "rot"]
     assert list(manifest["graphs"]["text"]["outputs"]) == ["text_pooled", "text_tokens", "text_mask"]
@@ -275,10 +277,6 @@ def test_voxelnet_gbd_and_image_checkpoints_are_refused_with_the_reason(tmp_path
     gru["model"]["text_encoder"] = {"type": "gru"}
     with pytest.raises(ExportError, match="Bi-GRU"):
         exportable(gru)
-    attention = load_config("mssg_late_sim.yaml")
-    attention["model"]["fusion"]["word_attention"] = 32
-    with pytest.raises(ExportError, match="token features"):
-        exportable(attention)
     with pytest.raises(Exception, match="exported folder"):
         load_backend(tmp_path / "nothing-here", "onnxruntime")
 

@@ -52,14 +52,14 @@ FORMATS = ("onnx", "openvino")
 OPSET = 18
 FRAME_INPUTS = ("voxels", "voxel_mask", "voxel_coords", "text_pooled")
 FRAME_WORD_INPUTS = ("text_tokens", "text_mask")  # also, with model.fusion.word_attention
+TEXT_INPUTS = ("input_ids", "attention_mask")
+TEXT_OUTPUTS = ("text_pooled", "text_tokens", "text_mask")
+HEAD_OUTPUTS = ("heatmap", "offset", "z", "size", "rot")
 
 
 def frame_word_inputs(config: dict) -> tuple:
     """The frame graph's token inputs for ``config``: FRAME_WORD_INPUTS with word attention, else none."""
     return FRAME_WORD_INPUTS if ((config.get("model") or {}).get("fusion") or {}).get("word_attention") else ()
-TEXT_INPUTS = ("input_ids", "attention_mask")
-TEXT_OUTPUTS = ("text_pooled", "text_tokens", "text_mask")
-HEAD_OUTPUTS = ("heatmap", "offset", "z", "size", "rot")
 
 
 class ExportError(ValueError):

@@ -61,11 +61,14 @@ def gaussian_cell_target(target_index: torch.Tensor, offset: torch.Tensor, grid_
     return torch.exp(-d2 / (2.0 * sigma ** 2)).flatten(1)
 
 
+def masked_log_softmax(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """log p with p = b exp(h) / sum(b exp(h)) over the kept locations (-inf where dropped): (B, L) -> (B, L)."""
+    return torch.log_softmax(logits.float().masked_fill(~mask, float("-inf")), dim=1)
+
+
 def masked_softmax_nll(logits: torch.Tensor, mask: torch.Tensor, target_index: torch.Tensor) -> torch.Tensor:
-    """-log p(target) with p = b exp(h) / sum(b exp(h)) over the kept locations: (B, L) -> (B,)."""
-    masked = logits.float().masked_fill(~mask, float("-inf"))
-    log_p = torch.log_softmax(masked, dim=1)
-    return -log_p.gather(1, target_index.view(-1, 1)).squeeze(1)
+    """-log p(target) with p the :func:`masked_log_softmax` over the kept locations: (B, L) -> (B,)."""
+    return -masked_log_softmax(logits, mask).gather(1, target_index.view(-1, 1)).squeeze(1)
 
 
 class GroundingLoss(nn.Module):
@@ -120,8 +123,7 @@ class GroundingLoss(nn.Module):
             soft = gaussian_cell_target(index, targets["offset"][valid], outputs["heatmap"].shape[-2:],
                                         self.target_sigma) * mask
             soft = soft / soft.sum(1, keepdim=True)
-            log_p = torch.log_softmax(logits.float().masked_fill(~mask, float("-inf")), dim=1)
-            loss_conf = -(soft * log_p.masked_fill(~mask, 0.0)).sum(1).mean()
+            loss_conf = -(soft * masked_log_softmax(logits, mask).masked_fill(~mask, 0.0)).sum(1).mean()
         else:
             loss_conf = masked_softmax_nll(logits, mask, index).mean()
         predicted = CenterGridCoder.gather({k: outputs[k][valid] for k in REGRESSION_CHANNELS}, index)

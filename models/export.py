@@ -333,9 +333,8 @@ def export_model(model, config: dict, out_dir, fmt: str = "onnx", source: Option
         Dim("pillars", min=1, max=1 << 22)
     _onnx_export(text_graph, (text_inputs["input_ids"], text_inputs["attention_mask"]), TEXT_INPUTS, TEXT_OUTPUTS,
                  {"input_ids": {1: tokens}, "attention_mask": {1: tokens}}, onnx_dir / "text.onnx")
-    word_dims = {"text_tokens": {0: commands, 1: Dim("words", min=2, max=int(positions))}} if words else {}
-    if words:
-        word_dims["text_mask"] = dict(word_dims["text_tokens"])
+    word_count = Dim("words", min=2, max=int(positions))
+    word_dims = {name: {0: commands, 1: word_count} for name in words}
     _onnx_export(frame_graph, (frame_inputs["voxels"], frame_inputs["voxel_mask"], frame_inputs["voxel_coords"],
                                pooled, *word_args), FRAME_INPUTS + words, HEAD_OUTPUTS,
                  {"voxels": {0: pillars}, "voxel_mask": {0: pillars}, "voxel_coords": {0: pillars},

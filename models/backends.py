@@ -353,12 +353,13 @@ class OpenVINOBackend(ExportedBackend):
             compiled, request = graph["dynamic"]
         else:
             inputs = self._pad_words(self._pad_pillars(inputs))
-            key = (len(inputs["voxels"]), len(inputs["text_pooled"]),
-                   inputs["text_tokens"].shape[1] if "text_tokens" in inputs else 0)
+            shapes = {name: list(value.shape) for name, value in inputs.items()}
+            key = tuple(tuple(shape) for shape in shapes.values())  # the shapes it is compiled for
             if key not in graph["static"]:
                 model = self._core.read_model(str(graph["path"]))
-                model.reshape({name: list(value.shape) for name, value in inputs.items()})
-                graph["static"][key] = self._compile(model, f"{graph['path'].name} for {key[0]} pillars")
+                model.reshape(shapes)
+                graph["static"][key] = self._compile(model, f"{graph['path'].name} for {len(inputs['voxels'])} "
+                                                            "pillars")
             compiled, request = graph["static"][key]
         request.infer(inputs)
         return [np.array(request.get_output_tensor(i).data) for i in range(len(compiled.outputs))]  # copies

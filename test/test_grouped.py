@@ -158,6 +158,21 @@ def test_grouped_epoch_batches_cover_keyframes_and_cap_commands():
         assert len({by_cloud[i] for i in g}) == 1
 
 
+def test_grouped_epoch_batches_shard_one_global_step_over_ranks():
+    groups = [[i] for i in range(9)]
+    global_steps = grouped_epoch_batches(groups, 4, epoch=3, seed=1)  # 2 steps of 4 keyframes, one left over
+    shards = [grouped_epoch_batches(groups, 2, epoch=3, seed=1, rank=r, world=2) for r in (0, 1)]
+    assert [len(s) for s in shards] == [2, 2] and all(len(step) == 2 for s in shards for step in s)
+    for k, step in enumerate(global_steps):  # disjoint shards that together are the one-process step
+        assert sorted(shards[0][k] + shards[1][k]) == sorted(step)
+        assert not set(map(tuple, shards[0][k])) & set(map(tuple, shards[1][k]))
+    capped = [grouped_epoch_batches([[0, 1, 2], [3], [4, 5]], 1, 0, 0, max_commands=1, rank=r, world=2)
+              for r in (0, 1)]
+    assert capped == [[], []], "a capped step left with one group for two ranks is dropped on both"
+    with pytest.raises(ValueError, match="rank 2"):
+        grouped_epoch_batches(groups, 2, 0, 0, rank=2, world=2)
+
+
 def test_load_group_moves_every_box_with_the_clouds_augmentation(sim_dataroot):
     from training.data.builder import build_dataset
     from training.data.grouped import keyframe_groups

@@ -7,6 +7,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from models.checkpoint import load_model
 
 TINY = ["--set", "eval.max_commands=8", "--set", "train.log_every=1", "--set", "train.batch_size=2"]
@@ -62,9 +64,12 @@ def test_resume_after_kill_continues_at_the_saved_step(sim_dataroot, tmp_path):
     assert not list(run.rglob("*.pt")) and not list(run.rglob("*.pkl")), "no pickle checkpoints"
 
 
-def test_torchrun_two_cpu_processes(sim_dataroot, tmp_path):
+@pytest.mark.parametrize("grouped", [False, True], ids=["per_command", "grouped_by_keyframe"])
+def test_torchrun_two_cpu_processes(sim_dataroot, tmp_path, grouped):
     run = tmp_path / "ddp"
     cmd = _train_cmd(sim_dataroot, run, "--max-steps", "3")
+    if grouped:  # the main job's batches: each rank grounds every command of its own keyframe
+        cmd += ["--set", "train.group_by_keyframe=true", "--set", "train.batch_size=1"]
     cmd[1:3] = ["-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port", str(29500 + os.getpid() % 500),
                 "-m", "training.train"]
     result = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)

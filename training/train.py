@@ -248,13 +248,12 @@ def train(args) -> dict:
     epochs = int(train_cfg.get("epochs", 20))
     # train.group_by_keyframe: a step = batch_size keyframes with all their commands (training.data.grouped)
     groups = keyframe_groups(train_set) if train_cfg.get("group_by_keyframe", False) else None
-    if groups is not None and info.world_size > 1:
-        raise ValueError("train.group_by_keyframe does not shard over ranks yet; train on one process")
     max_commands = train_cfg.get("max_commands_per_step")
 
     def batches_of(epoch: int) -> list:
         if groups is not None:
-            return grouped_epoch_batches(groups, batch_size, epoch, seed, int(max_commands) if max_commands else None)
+            return grouped_epoch_batches(groups, batch_size, epoch, seed, int(max_commands) if max_commands else None,
+                                         info.rank, info.world_size)
         return epoch_batches(len(train_set), batch_size, epoch, seed, info.rank, info.world_size)
 
     def load_batch(item: list) -> dict:

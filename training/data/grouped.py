@@ -28,21 +28,30 @@ def keyframe_groups(dataset: Talk2CarDataset) -> list[list[int]]:
 
 
 def grouped_epoch_batches(groups: Sequence[Sequence[int]], keyframes_per_step: int, epoch: int, seed: int,
-                          max_commands: Optional[int] = None) -> list[list[list[int]]]:
+                          max_commands: Optional[int] = None, rank: int = 0, world: int = 1) -> list[list[list[int]]]:
     """Deterministic per-epoch shuffle of keyframes; each step = ``keyframes_per_step`` groups of command indices
-    (with ``max_commands``, a seeded random subset of the step's commands; emptied groups are dropped)."""
+    (with ``max_commands``, a seeded random subset of the step's commands; emptied groups are dropped).
+
+    With ``world`` > 1 ranks (torchrun), ``keyframes_per_step`` is per rank, as ``train.batch_size`` is for
+    ungrouped batches: a global step draws ``keyframes_per_step * world`` keyframes (``max_commands`` caps them all)
+    and deals them out round-robin, so the ranks' shards are disjoint and together form the one-process schedule
+    of the global step; a step with fewer groups than ranks is dropped on every rank."""
+    if not 0 <= rank < world:
+        raise ValueError(f"rank {rank} outside a world of {world}")
+    per_step = keyframes_per_step * world
     rng = np.random.default_rng((seed, epoch, 1))
     order = rng.permutation(len(groups))
     steps = []
-    for start in range(0, len(order) - keyframes_per_step + 1, keyframes_per_step):
-        step = [list(groups[g]) for g in order[start:start + keyframes_per_step]]
+    for start in range(0, len(order) - per_step + 1, per_step):
+        step = [list(groups[g]) for g in order[start:start + per_step]]
         total = sum(len(g) for g in step)
         if max_commands and total > max_commands:
             flat = [(k, i) for k, g in enumerate(step) for i in g]
             keep = sorted(rng.choice(len(flat), size=max_commands, replace=False))
             step = [[i for k2, i in (flat[j] for j in keep) if k2 == k] for k in range(len(step))]
             step = [g for g in step if g]
-        steps.append(step)
+        if len(step) >= world:
+            steps.append(step[rank::world])
     return steps
 
 

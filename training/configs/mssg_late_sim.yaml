@@ -24,5 +24,5 @@ train:
   group_by_keyframe: true
   batch_size: 2         # keyframes per step, each with all its commands (~4.3 on the default dataroot)
   # the pretrained embeddings and first BERT layer stay as pretrained, the top layer fine-tunes at lr/10: no gradient
-  # below it, 1.16x the steps per CPU-second, the same dev AP at equal steps (+0.6 ± 1.0 at 1,000)
+  # below it, 1.16x the steps per CPU-second; at equal steps dev +0.6 ± 1.0 (1,000), held out -1.8 ± 1.0 (1,125)
   freeze: [text_encoder.bert.embeddings, text_encoder.bert.encoder.layer.0]

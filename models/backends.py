@@ -265,7 +265,7 @@ class ExportedBackend:
             rows = np.flatnonzero(index == c)
             if len(rows) == 0:
                 continue
-            cloud = cloud.detach().cpu().numpy() if hasattr(cloud, "detach") else np.asarray(cloud)
+            cloud = _numpy(cloud)
             voxels, mask, coords = self.voxelizer(cloud)
             inputs = {"voxels": voxels, "voxel_mask": mask, "voxel_coords": coords,
                       "text_pooled": np.ascontiguousarray(pooled[rows])}
@@ -281,8 +281,9 @@ class ExportedBackend:
         return {name: torch.from_numpy(np.stack([p[k] for p in parts])) for k, name in enumerate(HEAD_OUTPUTS)}
 
 
-def _numpy(value, dtype) -> np.ndarray:
-    """A torch tensor or numpy array -> numpy of ``dtype`` (text features come from either encoder)."""
+def _numpy(value, dtype=None) -> np.ndarray:
+    """A torch tensor or numpy array -> numpy (of ``dtype``; None keeps its own): clouds and text features come as
+    either."""
     return np.asarray(value.detach().cpu() if hasattr(value, "detach") else value, dtype=dtype)
 
 

@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from models.heads import cell_centers
+from models.inputs import per_command
 from models.registry import Registry
 
 COORD_SCALE_M = 50.0
@@ -81,16 +82,19 @@ class TextBEVFusion(nn.Module):
         return self.modulate(self.project(bev_maps), text, tokens, token_mask)
 
     def modulate(self, bev: torch.Tensor, text: torch.Tensor, tokens: torch.Tensor | None = None,
-                 token_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """``(f_text W_t) * bev``: the language part, one row of ``text`` per map of ``bev``; with
-        ``word_attention``, + each cell's attention read of ``tokens`` (B, T, C_text), ``token_mask`` (B, T)."""
+                 token_mask: torch.Tensor | None = None, cloud_index: torch.Tensor | None = None) -> torch.Tensor:
+        """``(f_text W_t) * bev``: the language part, one row of ``text`` per command; with ``word_attention``,
+        + each cell's attention read of ``tokens`` (B, T, C_text), ``token_mask`` (B, T). ``bev`` is one map per
+        command, or with ``cloud_index`` (B,) one per cloud: the command-free query then runs once per cloud."""
         gate = self.text_proj(text)[:, :, None, None]
+        query = self.word_query(bev) if self.word_attention else None
+        bev = per_command(bev, cloud_index)
         if not self.word_attention:
             return gate * bev
         if tokens is None or token_mask is None:
             raise ValueError("model.fusion.word_attention needs the command's token features and mask")
         c, h, w = bev.shape[1:]
-        query = self.word_query(bev).flatten(2).transpose(1, 2)  # (B, HW, d)
+        query = per_command(query, cloud_index).flatten(2).transpose(1, 2)  # (B, HW, d)
         scores = query @ self.word_key(tokens).transpose(1, 2) * self.word_attention ** -0.5  # (B, HW, T)
         scores = scores.masked_fill(~token_mask[:, None, :], float("-inf"))
         read = torch.softmax(scores, dim=2) @ self.word_value(tokens)  # (B, HW, C)

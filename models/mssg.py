@@ -96,8 +96,7 @@ class MSSG(nn.Module):
             aux = self.aux_detection(torch.cat(bev_maps, dim=1))
         if self.fusion.late:  # the WSA context runs once per cloud, the language multiplies in after it
             context = self.wsa(self.fusion.project(bev_maps))
-            outputs = self.head(self.fusion.modulate(per_command(context, cloud_index), text.pooled, text.tokens,
-                                                     text.mask))
+            outputs = self.head(self.fusion.modulate(context, text.pooled, text.tokens, text.mask, cloud_index))
         else:  # the paper: fusion, then WSA on the language-conditioned map, per command
             outputs = self.head(self.wsa(self.fusion([per_command(m, cloud_index) for m in bev_maps], text.pooled,
                                                      text.tokens, text.mask)))

@@ -1,6 +1,6 @@
 # MSSG on the embedded default, arranged for accuracy per CPU-second (issue 14), the main job's config:
 # - model.fusion.late: the WSA context blocks run on the point BEV before the text product, so with grouped batches
-#   (train.group_by_keyframe) a step grounds every command of 2 keyframes for about the cost of one;
+#   (train.group_by_keyframe) a step grounds every command of a keyframe for about the cost of one;
 # - model.aux_detection: the detector's 10-class head on the same BEV, trained on every annotated object of the
 #   keyframe (recognition, the main source of wrong boxes), 4 % more CPU per step.
 # Measured at 928 steps on a 2,000-command dev dataroot of another seed (BEV AP@A): late fusion alone 26.4 on the
@@ -22,7 +22,9 @@ model:
     target_sigma: 1.0   # Gaussian confidence target, in cells (0: the paper's one-hot GT cell)
 train:
   group_by_keyframe: true
-  batch_size: 2         # keyframes per step, each with all its commands (~4.3 on the default dataroot)
+  # keyframes per step, each with all its commands (~9 on the main job's data): 1 keyframe, twice the steps of 2 for
+  # about the same CPU, dev +2.1 BEV AP@A on the mean of 3 training seeds (README, "Training seeds")
+  batch_size: 1
   # the pretrained embeddings and first BERT layer stay as pretrained, the top layer fine-tunes at lr/10: no gradient
   # below it, 1.16x the steps per CPU-second; at equal steps dev +0.6 ± 1.0 (1,000), held out -1.8 ± 1.0 (1,125)
   freeze: [text_encoder.bert.embeddings, text_encoder.bert.encoder.layer.0]

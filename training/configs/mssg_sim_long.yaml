@@ -6,5 +6,6 @@
 # data: held out (seed 11) 61.9 BEV AP@A in 58 min of training on 2 threads of a 95 GFLOP/s machine (README).
 _base_: mssg_late_sim.yaml
 train:
+  batch_size: 2         # 2 keyframes per step, as measured (the main job now steps 1 keyframe at a time)
   steps: 11136          # 48 epochs of the default 2,000-command dataroot (232 steps of 2 keyframes each)
   save_every_steps: 500

@@ -87,14 +87,13 @@ class TextBEVFusion(nn.Module):
         + each cell's attention read of ``tokens`` (B, T, C_text), ``token_mask`` (B, T). ``bev`` is one map per
         command, or with ``cloud_index`` (B,) one per cloud: the command-free query then runs once per cloud."""
         gate = self.text_proj(text)[:, :, None, None]
-        query = self.word_query(bev) if self.word_attention else None
-        bev = per_command(bev, cloud_index)
         if not self.word_attention:
-            return gate * bev
+            return gate * per_command(bev, cloud_index)
         if tokens is None or token_mask is None:
             raise ValueError("model.fusion.word_attention needs the command's token features and mask")
+        query = per_command(self.word_query(bev), cloud_index).flatten(2).transpose(1, 2)  # (B, HW, d)
+        bev = per_command(bev, cloud_index)
         c, h, w = bev.shape[1:]
-        query = per_command(query, cloud_index).flatten(2).transpose(1, 2)  # (B, HW, d)
         scores = query @ self.word_key(tokens).transpose(1, 2) * self.word_attention ** -0.5  # (B, HW, T)
         scores = scores.masked_fill(~token_mask[:, None, :], float("-inf"))
         read = torch.softmax(scores, dim=2) @ self.word_value(tokens)  # (B, HW, C)

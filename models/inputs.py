@@ -105,7 +105,9 @@ def collate(samples: Sequence[GroundingSample], device=None) -> dict:
             if lacking:
                 raise ValueError(f"collate: samples with an image but no {name}: {lacking}")
         images = torch.from_numpy(np.stack([s.image for s in samples])).to(device)
-        batch["images"] = images.permute(0, 3, 1, 2).float().div_(255.0)
+        # convert in the (B, H, W, 3) layout, then view it as (B, 3, H, W): the same values, and both the conversion
+        # and the image encoder's resize run faster than on a strided permuted copy
+        batch["images"] = images.float().div_(255.0).permute(0, 3, 1, 2)
         batch["cam_intrinsics"] = _stack([s.cam_intrinsic for s in samples], device)
         batch["lidar2cam"] = _stack([s.lidar2cam for s in samples], device)
         batch["aug"] = _stack([s.aug for s in samples], device)

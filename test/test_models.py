@@ -16,7 +16,8 @@ from models.heads import CenterGridCoder
 from models.point_encoders import Voxelizer, build_point_encoder
 from models.wsa import WindowAttention
 from training.checkpoint import build_model
-from training.losses import GroundingLoss, gaussian_cell_target, masked_softmax_nll, sample_location_mask
+from training.losses import (GroundingLoss, gaussian_cell_target, masked_softmax_nll, regression_window,
+                             sample_location_mask)
 
 torch.set_num_threads(2)
 
@@ -236,6 +237,31 @@ def test_soft_target_is_one_hot_in_the_limit_and_rewards_the_gt_cells_neighbours
     assert one_hot(raised, gt, coder)["loss_conf"] > one_hot(maps, gt, coder)["loss_conf"]
     with pytest.raises(ValueError, match="target_sigma"):
         GroundingLoss(target_sigma=-1.0)
+
+
+def test_regression_window_trains_the_gt_cells_neighbours_with_the_offset_seen_from_each():
+    # 2 x 3 grid of 1 m cells from (0, 0); GT centre (2.25, 1.5) -> cell row 1, col 2 (a corner of the grid)
+    coder = CenterGridCoder([0, 0, -3, 3, 2, 3], [1.0, 1.0])
+    gt = torch.tensor([[2.25, 1.5, -0.5, 2.0, 4.0, 1.5, 0.3]])
+    targets = coder.encode(gt, (2, 3))
+    exact = {"heatmap": torch.zeros(1, 1, 2, 3), "z": torch.full((1, 1, 2, 3), -0.5),
+             "size": torch.log(torch.tensor([2.0, 4.0, 1.5])).view(1, 3, 1, 1).expand(1, 3, 2, 3),
+             "rot": torch.tensor([math.sin(0.3), math.cos(0.3)]).view(1, 2, 1, 1).expand(1, 2, 2, 3)}
+    cols, rows = torch.meshgrid(torch.arange(3.0), torch.arange(2.0), indexing="xy")
+    exact["offset"] = torch.stack([2.25 - cols, 1.5 - rows])[None]  # the centre seen from every cell, in cells
+    windowed = GroundingLoss(reg_radius=1).eval()
+    assert windowed(exact, gt, coder)["loss_reg"].item() == pytest.approx(0.0, abs=1e-6)
+    wrong_neighbour = {**exact, "z": exact["z"].clone()}
+    wrong_neighbour["z"][0, 0, 1, 1] += 1.0  # the cell left of the GT cell
+    assert GroundingLoss(reg_radius=0).eval()(wrong_neighbour, gt, coder)["loss_reg"].item() == pytest.approx(0, abs=1e-6)
+    # weight exp(-(d^2 - d0^2) / 2): the GT centre (x 2.25) lies 0.25 cells from the GT cell's centre (2.5) and 0.75
+    # from its left neighbour's (1.5)
+    expected = math.exp(-(0.75 ** 2 - 0.25 ** 2) / 2)
+    assert windowed(wrong_neighbour, gt, coder)["loss_reg"].item() == pytest.approx(expected, rel=1e-5)
+    cells, weights, _ = regression_window(targets["index"], targets["offset"], (2, 3), 1)
+    assert weights[0].tolist().count(0.0) == 5 and weights[0, 4].item() == pytest.approx(1.0)  # 5 outside the grid
+    with pytest.raises(ValueError, match="reg_radius"):
+        GroundingLoss(reg_radius=-1)
 
 
 def test_location_mask_keeps_target_and_about_gamma_of_the_rest():

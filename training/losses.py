@@ -18,7 +18,10 @@
 Keys (``model.loss``): ``gamma`` (0.4), ``reg_weight`` (0.25), ``code_weights`` (optional per-part
 weights, e.g. {offset: 1, z: 1, size: 1, rot: 1}), ``attribute_weight`` (1.0), ``target_sigma`` (0: the paper's
 one-hot target; > 0, in cells: a Gaussian around the GT centre, normalised over the kept cells, so the
-neighbours of the right cell on the right object are not pushed down as negatives; training only).
+neighbours of the right cell on the right object are not pushed down as negatives; training only),
+``reg_radius`` (0: L_reg at the GT cell only, the paper; r > 0: also at the cells of its (2r + 1)^2 window, each
+with the offset seen from that cell, weighted exp(-(d^2 - d0^2) / 2) by its centre's distance d to the GT centre:
+the argmax of a Gaussian-trained heatmap often lands next to the GT cell, whose regression was never trained).
 
 Also here: the CenterPoint detector's loss (:class:`DetectionLoss`: Gaussian heatmap targets, focal
 loss, L1 at every object's centre) and the GBD matching loss (:class:`GBDLoss`).
@@ -61,6 +64,28 @@ def gaussian_cell_target(target_index: torch.Tensor, offset: torch.Tensor, grid_
     return torch.exp(-d2 / (2.0 * sigma ** 2)).flatten(1)
 
 
+def regression_window(target_index: torch.Tensor, offset: torch.Tensor, grid_shape, radius: int):
+    """The cells where the regression is trained: the GT cell and, with ``radius`` r > 0, its (2r + 1)^2 window,
+    since the heatmap argmax (Gaussian target) often lands next to the GT cell and decodes that cell's regression.
+
+    Returns ``cells`` (N, K) flat indices, ``weights`` (N, K): exp(-(d^2 - d0^2) / 2) of each cell centre's distance
+    d (cells) to the GT centre, d0 the GT cell's, so the GT cell weighs 1 as with r = 0 and cells outside the grid
+    0; and ``shift`` (1, K, 2): each cell's (column, row) offset from the GT cell, subtracted from the offset
+    target."""
+    h, w = int(grid_shape[0]), int(grid_shape[1])
+    steps = torch.arange(-radius, radius + 1, device=target_index.device)
+    dy, dx = torch.meshgrid(steps, steps, indexing="ij")
+    shift = torch.stack([dx.flatten(), dy.flatten()], dim=1)  # (K, 2) column, row
+    row = torch.div(target_index, w, rounding_mode="floor")[:, None] + shift[None, :, 1]
+    col = (target_index % w)[:, None] + shift[None, :, 0]
+    inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
+    cells = torch.where(inside, row * w + col, target_index[:, None])
+    centre = offset.float()[:, None, :] - 0.5  # the GT centre relative to the GT cell's centre
+    d2 = ((centre - shift[None].float()) ** 2).sum(dim=2) - (centre ** 2).sum(dim=2)
+    weights = torch.exp(-0.5 * d2) * inside
+    return cells, weights, shift[None].float()
+
+
 def masked_log_softmax(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """log p with p = b exp(h) / sum(b exp(h)) over the kept locations (-inf where dropped): (B, L) -> (B, L)."""
     return torch.log_softmax(logits.float().masked_fill(~mask, float("-inf")), dim=1)
@@ -73,8 +98,11 @@ def masked_softmax_nll(logits: torch.Tensor, mask: torch.Tensor, target_index: t
 
 class GroundingLoss(nn.Module):
     def __init__(self, gamma: float = 0.4, reg_weight: float = 0.25, code_weights: Optional[dict] = None,
-                 attribute_weight: float = 1.0, target_sigma: float = 0.0):
+                 attribute_weight: float = 1.0, target_sigma: float = 0.0, reg_radius: int = 0):
         super().__init__()
+        if int(reg_radius) != reg_radius or reg_radius < 0:
+            raise ValueError(f"model.loss.reg_radius must be an integer >= 0 (0: the GT cell only), got {reg_radius}")
+        self.reg_radius = int(reg_radius)
         if target_sigma < 0:
             raise ValueError(f"model.loss.target_sigma must be >= 0 (0: the paper's one-hot target), got {target_sigma}")
         self.target_sigma = float(target_sigma)
@@ -126,10 +154,15 @@ class GroundingLoss(nn.Module):
             loss_conf = -(soft * masked_log_softmax(logits, mask).masked_fill(~mask, 0.0)).sum(1).mean()
         else:
             loss_conf = masked_softmax_nll(logits, mask, index).mean()
-        predicted = CenterGridCoder.gather({k: outputs[k][valid] for k in REGRESSION_CHANNELS}, index)
+        cells, weights, cell_shift = regression_window(index, targets["offset"][valid], outputs["heatmap"].shape[-2:],
+                                                       self.reg_radius)
+        predicted = CenterGridCoder.gather({k: outputs[k][valid] for k in REGRESSION_CHANNELS}, cells)  # (N, K, C)
         parts = {}
         for name in REGRESSION_CHANNELS:
-            parts[name] = (predicted[name].float() - targets[name][valid]).abs().sum(dim=1).mean()
+            target = targets[name][valid][:, None, :]
+            if name == "offset":  # the centre seen from each window cell
+                target = target - cell_shift
+            parts[name] = ((predicted[name].float() - target).abs().sum(dim=2) * weights).sum(dim=1).mean()
         loss_reg = sum(self.code_weights[name] * parts[name] for name in REGRESSION_CHANNELS)
         result.update(loss=loss_conf + self.reg_weight * loss_reg, loss_conf=loss_conf.detach(),
                       loss_reg=loss_reg.detach(), **{f"loss_{k}": v.detach() for k, v in parts.items()})

@@ -26,7 +26,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from lidar_grounding_ros.pointcloud2 import DEFAULT_FIELDS, CloudError, cloud_to_array
-from models.inputs import GroundingSample, collate, front_camera_mask
+from models.inputs import GroundingSample, collate, front_camera_mask, paint_points
 from models.tracking import TrackParams, Tracker, pose_matrix
 
 REPLACEMENT_CHARACTER = "\ufffd"
@@ -306,7 +306,10 @@ class GrounderCore:
         data_cfg = config.get("data", {}) if isinstance(config, dict) else {}
         self.front_camera_filter = bool(data_cfg.get("front_camera_filter", True))
         # an image branch (MSSG + Img) reads images; data.load_image says the same for other image models
-        self.uses_image = self.backend.uses_image or bool(data_cfg.get("load_image", False))
+        self.image_in_batch = self.backend.uses_image or bool(data_cfg.get("load_image", False))
+        # data.paint_points: each point carries the camera's colour (models.inputs.paint_points), as offline
+        self.paint_points = bool(data_cfg.get("paint_points", False))
+        self.uses_image = self.image_in_batch or self.paint_points
         self.n_sweeps = int(data_cfg.get("n_sweeps", 0))
         self.drops = DropCounter()
         self._lock = threading.Lock()
@@ -381,8 +384,10 @@ class GrounderCore:
                                  rng.uniform(0, 255, (4096, 1)), rng.integers(0, 32, (4096, 1))], axis=1)
         if self.n_sweeps:
             points = np.concatenate([points, np.zeros((len(points), 1))], axis=1)
+        if self.paint_points:
+            points = paint_points(points, None, np.eye(4), np.eye(3), (1, 1))
         image_inputs = {}
-        if self.uses_image:  # a grey nuScenes-sized frame, camera looking along +y, so the encoder warms up too
+        if self.image_in_batch:  # a grey nuScenes-sized frame, camera looking along +y, so the encoder warms up too
             image_inputs = {"image": np.full((900, 1600, 3), 128, np.uint8),
                             "cam_intrinsic": np.array([[1266.0, 0, 800], [0, 1266.0, 450], [0, 0, 1]]),
                             "lidar2cam": np.array([[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]])}
@@ -641,16 +646,16 @@ class GrounderCore:
         return front_camera_mask(points, lidar_to_camera, camera.intrinsic, (camera.width, camera.height))
 
     def _image_inputs(self, stamp_ns: int) -> dict:
-        """Image-branch inputs for a GroundingSample: the Image nearest in time (within image_sync_tolerance),
+        """Camera inputs for a GroundingSample (image branch, painting): the Image nearest in time (within image_sync_tolerance),
         the latest camera_info and the LiDAR -> camera extrinsic; ``aug`` stays the identity. Without them
-        the sample carries no image and the model's image BEV map is zeros (logged once)."""
+        the sample carries no image: the model's image BEV map is zeros, painted points are black (logged once)."""
         if not self.uses_image:
             return {}
         with self._lock:
             camera, lidar_to_camera = self._camera, self._lidar_to_camera
         if camera is None or lidar_to_camera is None:
-            self._once("no_camera", "warning", "the checkpoint has an image branch but camera_info or lidar_to_camera "
-                       "is missing: grounding with a zero image BEV map (logged once)")
+            self._once("no_camera", "warning", f"the checkpoint reads the camera but camera_info or lidar_to_camera "
+                       f"is missing: grounding with {self._without_image} (logged once)")
             return {}
         msg = self.nearest_image(stamp_ns)
         image = None
@@ -661,9 +666,23 @@ class GrounderCore:
                 self.drop(e)
         if image is None:
             self._once("no_image", "warning", f"no image within {self.params.image_sync_tolerance} s of a cloud: "
-                       "grounding with a zero image BEV map (logged once)")
+                       f"grounding with {self._without_image} (logged once)")
             return {}
         return {"image": image, "cam_intrinsic": camera.intrinsic, "lidar2cam": lidar_to_camera}
+
+    @property
+    def _without_image(self) -> str:
+        return "a zero image BEV map" if self.image_in_batch else "black painted points"
+
+    def _paint(self, points: np.ndarray, image_inputs: dict) -> np.ndarray:
+        """The camera's colour on each point, the offline loader's very function; black without an image (the
+        _image_inputs warning says why)."""
+        with self._lock:
+            camera, lidar_to_camera = self._camera, self._lidar_to_camera
+        if camera is None or lidar_to_camera is None:
+            return paint_points(points, None, np.eye(4), np.eye(3), (1, 1))
+        return paint_points(points, image_inputs.get("image"), lidar_to_camera, camera.intrinsic,
+                            (camera.width, camera.height))
 
     def _predict(self, batch: dict, stamp_ns: int, command: str) -> tuple[np.ndarray, float, float]:
         """(box, score, track ms) of one cloud. With ``track`` on (and a heatmap model) the head maps are decoded
@@ -734,6 +753,10 @@ class GrounderCore:
         except InputError as e:
             self.drop(e)
             return None
+        if self.paint_points:
+            points = self._paint(points, image_inputs)
+            if not self.image_in_batch:
+                image_inputs = {}
         prepared = time.perf_counter()
         sample = GroundingSample(command_token=f"ros:{stamp_ns}", command=command, points=points,
                                  timestamp=stamp_ns // 1000, **image_inputs)

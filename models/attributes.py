@@ -22,7 +22,8 @@ collapsed it onto "none" within 100 steps.
 
 Keys (``model.attributes``): ``words`` (the vocabulary; ``"grey|gray"`` lists synonyms of one attribute;
 default :data:`COLOUR_WORDS`), ``hidden`` (32: width of the image head), ``scale`` (1.0: initial value of
-the learned score scale).
+the learned score scale); ``painted_columns`` (the r, g, b columns of painted points, ``data.paint_points``) and
+``painted_channels`` (16) read the colour from the points (:class:`PaintedColourBEV`) instead of an image branch.
 """
 from __future__ import annotations
 
@@ -77,6 +78,8 @@ class AttributeGrounding(nn.Module):
         self.token_attention = nn.Linear(text_channels, 1)
         self.text_head = nn.Linear(text_channels, k + 1)
         self.scale = nn.Parameter(torch.tensor(float(scale)))
+        self.colour_map: PaintedColourBEV | None = None  # build_attributes sets it for painted points
+        self.fuse_colour = False  # the painted colour map also joins the fusion's BEV maps
 
     def forward(self, image_bev: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:
         cell_logits = self.image_head(image_bev)
@@ -89,11 +92,72 @@ class AttributeGrounding(nn.Module):
         return {"attr_cell_logits": cell_logits, "attr_text_logits": text_logits, "attr_score": score}
 
 
-def build_attributes(cfg: dict | None, image_channels: int | None, text_channels: int) -> AttributeGrounding | None:
+class PaintedColourBEV(nn.Module):
+    """Painted points (``data.paint_points``: r, g, b per point) -> a colour map on the head's grid, in place of the
+    image branch's: each point's colour and height through a linear layer + BN + ReLU, max over the points of
+    each cell. The height lets it prefer a car's roof and sides over the road around it. A few thousand
+    multiply-adds per point; no image in the batch."""
+
+    def __init__(self, columns: Sequence[int], origin: Sequence[float], cell_size: Sequence[float],
+                 channels: int = 16, pool: int = 1):
+        super().__init__()
+        self.columns = [int(c) for c in columns]
+        if len(self.columns) != 3 or min(self.columns) < 3:
+            raise ValueError(f"model.attributes.painted_columns must be the 3 point columns of r, g, b (after x, y, z), "
+                             f"got {list(columns)}")
+        self.origin, self.cell_size = tuple(float(v) for v in origin), tuple(float(v) for v in cell_size)
+        self.out_channels = int(channels)
+        self.point_net = nn.Sequential(nn.Linear(4, channels, bias=False), nn.BatchNorm1d(channels, eps=1e-3),
+                                       nn.ReLU())
+        if int(pool) < 1 or int(pool) % 2 == 0:
+            raise ValueError(f"model.attributes.painted_pool must be an odd cell count >= 1, got {pool}")
+        self.pool = int(pool)
+
+    def forward(self, points: Sequence[torch.Tensor], grid_shape: Sequence[int]) -> torch.Tensor:
+        h, w = int(grid_shape[0]), int(grid_shape[1])
+        need = max(self.columns) + 1
+        device = self.point_net[0].weight.device
+        cells, features = [], []
+        for i, p in enumerate(points):
+            if p.ndim != 2 or p.shape[1] < need:
+                raise ValueError(f"points[{i}] must be (N, >={need}) with r, g, b in columns {self.columns} "
+                                 f"(data.paint_points), got {tuple(p.shape)}")
+            p = p.to(device=device, dtype=torch.float32)
+            col = torch.floor((p[:, 0] - self.origin[0]) / self.cell_size[0]).long()
+            row = torch.floor((p[:, 1] - self.origin[1]) / self.cell_size[1]).long()
+            inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+            cells.append((i * h + row[inside]) * w + col[inside])
+            features.append(torch.cat([p[inside][:, self.columns], p[inside, 2:3] / 4.0], dim=1))
+        x = self.point_net(torch.cat(features))
+        cells = torch.cat(cells)
+        out = x.new_zeros(len(points) * h * w, x.shape[1])  # ReLU output >= 0: empty cells stay 0
+        out = out.scatter_reduce(0, cells[:, None].expand(-1, x.shape[1]), x, "amax", include_self=True)
+        out = out.view(len(points), h, w, -1).permute(0, 3, 1, 2).contiguous()
+        if self.pool > 1:  # each cell also sees its neighbours' colours: a car's sides around its centre cell
+            out = nn.functional.max_pool2d(out, self.pool, stride=1, padding=self.pool // 2)
+        return out
+
+
+def build_attributes(cfg: dict | None, image_channels: int | None, text_channels: int,
+                     grid: tuple | None = None) -> AttributeGrounding | None:
+    """``model.attributes`` -> AttributeGrounding on the image branch's map, or with ``painted_columns`` (the r, g, b
+    columns of painted points) on a :class:`PaintedColourBEV` (``painted_channels`` wide) of the head's ``grid``
+    ((origin, cell size)), kept as its ``colour_map``."""
     if cfg is None:
         return None
     if not isinstance(cfg, dict):
         raise ValueError(f"model.attributes must be a mapping (e.g. {{words: [red, blue]}}) or null, got {cfg!r}")
-    if image_channels is None:
-        raise ValueError("model.attributes needs the image branch (model.image_encoder): colour is only in the image")
-    return call_with_config(AttributeGrounding, "model.attributes", image_channels, text_channels, **cfg)
+    cfg = dict(cfg)
+    columns, channels = cfg.pop("painted_columns", None), cfg.pop("painted_channels", 16)
+    pool, fuse = cfg.pop("painted_pool", 1), bool(cfg.pop("painted_fusion", False))
+    colour_map = None
+    if columns is not None:
+        colour_map = PaintedColourBEV(columns, *grid, channels=channels, pool=pool)
+        image_channels = colour_map.out_channels
+    elif image_channels is None:
+        raise ValueError("model.attributes needs the image branch (model.image_encoder) or painted points "
+                         "(model.attributes.painted_columns with data.paint_points): colour is only in the image")
+    attributes = call_with_config(AttributeGrounding, "model.attributes", image_channels, text_channels, **cfg)
+    attributes.colour_map = colour_map
+    attributes.fuse_colour = fuse and colour_map is not None
+    return attributes

@@ -86,8 +86,9 @@ def exportable(config: dict) -> None:
     if encoder != "pillars":
         raise ExportError(f"model.point_encoder.type {encoder!r} is not exported: only pillars")
     if model.get("image_encoder") is not None or model.get("attributes") is not None:
-        raise ExportError("MSSG + Img (model.image_encoder / model.attributes) is not exported yet: the image "
-                          "branch and its pseudo-cube lifting run only with backend torch")
+        raise ExportError("MSSG + Img (model.image_encoder) and attribute grounding (model.attributes, also on "
+                          "painted points) are not exported yet: the image branch, its pseudo-cube lifting and the "
+                          "colour maps run only with backend torch")
     # model.aux_detection is a train-only head that predict never runs: exported without it
     text = (model.get("text_encoder") or {}).get("type")
     if text == "gru":
@@ -261,8 +262,9 @@ def _example_inputs(model):
     rng = np.random.default_rng(0)
     lo, hi = np.asarray(voxelizer.point_cloud_range[:3]), np.asarray(voxelizer.point_cloud_range[3:])
     n = 4096
-    points = np.concatenate([rng.uniform(lo, hi, (n, 3)), rng.uniform(0, 255, (n, 1)), rng.integers(0, 32, (n, 1))],
-                            axis=1).astype(np.float32)
+    extra = max(0, max(voxelizer.point_channels) + 1 - 5)  # time lag, painted colours, ...: in [0, 1)
+    points = np.concatenate([rng.uniform(lo, hi, (n, 3)), rng.uniform(0, 255, (n, 1)), rng.integers(0, 32, (n, 1)),
+                             rng.uniform(0, 1, (n, extra))], axis=1).astype(np.float32)
     points = np.concatenate([points, points[: n // 2] + 0.01], axis=0)  # several points per pillar
     voxels, mask, coords = voxelizer(points)
     tokens = model.tokenizer(["the car in front of us"], return_tensors="pt")

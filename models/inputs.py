@@ -2,7 +2,7 @@
 
 This is the models' input contract, so it sits below both the models and the data path: the loader
 (training.data) makes :class:`GroundingSample` s, the ROS node makes them from messages, and both use
-the same :func:`front_camera_mask`. See docs/ARCHITECTURE.md ("The sample"). Everything is in the
+the same :func:`front_camera_mask` (and :func:`paint_points`). See docs/ARCHITECTURE.md ("The sample"). Everything is in the
 LiDAR frame of the keyframe; ``aug`` records the point-cloud augmentation so the image branch can map
 augmented points back into the camera (``lidar2cam @ inv(aug)``).
 """
@@ -173,6 +173,32 @@ def project_to_image(points: np.ndarray, lidar2cam: np.ndarray, intrinsic: np.nd
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = pix[:, :2] / depth[:, None]
     return uv, depth
+
+
+def paint_points(points: np.ndarray, image: Optional[np.ndarray], lidar2cam: np.ndarray, intrinsic: np.ndarray,
+                 image_size: tuple[int, int]) -> np.ndarray:
+    """Append the camera's colour at each point, r, g, b in [0, 1]: (N, C) -> (N, C + 3) float32.
+
+    Point painting (Vora et al. 2020, with raw RGB instead of segmentation scores): LiDAR cannot see an object's
+    colour, the camera can, and one gather per point costs next to nothing beside an image branch. ``image_size``
+    is the (width, height) the intrinsics are calibrated for; ``image`` may be a reduced copy of that frame (a
+    JPEG decoded at 1/4 scale, say): pixel coordinates are scaled to its size. Points behind the camera or outside
+    the frame, and every point when ``image`` is None (no frame arrived), get black (0, 0, 0).
+    """
+    points = np.asarray(points, dtype=np.float32)
+    colour = np.zeros((len(points), 3), np.float32)
+    if image is not None and len(points):
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError(f"image must be uint8 (H, W, 3) RGB, got {image.dtype} {image.shape}")
+        height, width = image.shape[:2]
+        uv, depth = project_to_image(points, lidar2cam, intrinsic)
+        with np.errstate(invalid="ignore"):
+            col = np.floor(uv[:, 0] * (width / image_size[0]))
+            row = np.floor(uv[:, 1] * (height / image_size[1]))
+            inside = (depth > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
+        colour[inside] = image[row[inside].astype(np.intp), col[inside].astype(np.intp)] / np.float32(255.0)
+    return np.concatenate([points, colour], axis=1)
 
 
 def front_camera_mask(points: np.ndarray, lidar2cam: np.ndarray, intrinsic: np.ndarray,

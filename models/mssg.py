@@ -18,9 +18,10 @@ With a ``model.image_encoder`` section the model has an image branch (MSSG + Img
 and appends its BEV map to the list passed to the fusion; a batch without ``images`` gets a zero image BEV
 map (logged once). Without the section those keys are accepted and unused.
 
-With a ``model.attributes`` section (needs the image branch, ``models.attributes``) the image BEV map and the
-command's token features also give every cell an attribute score ("red" against the cell's colour), added
-to the heatmap logit; ``loss`` then gets the commands' attribute labels.
+With a ``model.attributes`` section (needs the image branch, or painted points, ``models.attributes``) the image
+BEV map (or the painted points' colour map) and the command's token features also give every cell an attribute
+score ("red" against the cell's colour), added to the heatmap logit; ``loss`` then gets the commands' attribute
+labels.
 
 Grouped batches (``models.inputs.collate_grouped``: several commands per cloud, ``cloud_index``): the point and
 image BEV maps are computed once per cloud and gathered per command before the fusion, so one BEV pass serves
@@ -91,6 +92,12 @@ class MSSG(nn.Module):
         bev_maps = [self.bev_backbone(self.point_encoder(points))]
         if self.image_branch is not None:
             bev_maps.append(self.image_branch(batch, bev_maps[0]))
+        colour = None
+        if self.attributes is not None:
+            colour = bev_maps[-1] if self.attributes.colour_map is None else \
+                self.attributes.colour_map(points, bev_maps[0].shape[2:])
+            if self.attributes.fuse_colour:
+                bev_maps.append(colour)
         aux = {}
         if self.aux_detection is not None and self.training:
             aux = self.aux_detection(torch.cat(bev_maps, dim=1))
@@ -101,7 +108,7 @@ class MSSG(nn.Module):
             outputs = self.head(self.wsa(self.fusion([per_command(m, cloud_index) for m in bev_maps], text.pooled,
                                                      text.tokens, text.mask)))
         if self.attributes is not None:
-            attributes = self.attributes(per_command(bev_maps[-1], cloud_index), text.tokens, text.mask)
+            attributes = self.attributes(per_command(colour, cloud_index), text.tokens, text.mask)
             outputs["heatmap"] = outputs["heatmap"] + attributes.pop("attr_score").to(outputs["heatmap"].dtype)
             outputs.update(attributes)
         outputs.update(aux)
@@ -151,9 +158,11 @@ def build_mssg(model_cfg: dict, tokenizer, bert: Optional[nn.Module] = None,
         image_branch = build_image_branch(model_cfg["image_encoder"], model_cfg.get("image_lifting", {}), coder.origin,
                                           coder.cell_size, bev_backbone.out_channels if same_width else None)
         bev_channels.append(image_branch.out_channels)
-    fusion = build_fusion(fusion_cfg, bev_channels, text_encoder.out_channels, grid=(coder.origin, coder.cell_size))
     attributes = build_attributes(model_cfg.get("attributes"), None if image_branch is None else
-                                  image_branch.out_channels, text_encoder.out_channels)
+                                  image_branch.out_channels, text_encoder.out_channels, (coder.origin, coder.cell_size))
+    if attributes is not None and attributes.fuse_colour:
+        bev_channels.append(attributes.colour_map.out_channels)
+    fusion = build_fusion(fusion_cfg, bev_channels, text_encoder.out_channels, grid=(coder.origin, coder.cell_size))
     wsa = build_wsa(model_cfg.get("wsa", {}), fusion.out_channels)
     head = build_head(model_cfg.get("head", {}), fusion.out_channels)
     aux_detection = None

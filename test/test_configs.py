@@ -61,6 +61,8 @@ def test_config_builds(name):
         np.array(config["model"]["point_encoder"]["point_cloud_range"][3:])
     points = np.concatenate([rng.uniform(lo, hi, (5000, 3)), rng.uniform(0, 255, (5000, 1)),
                              rng.integers(0, 32, (5000, 1))], axis=1).astype(np.float32)
+    if config["data"].get("paint_points"):  # the camera's r, g, b on each point (models.inputs.paint_points)
+        points = np.concatenate([points, rng.uniform(0, 1, (5000, 3)).astype(np.float32)], axis=1)
     torch.set_num_threads(2)
     out = model.predict(collate([GroundingSample(command_token="t", command="follow the red car", points=points)]))
     assert out["boxes"].shape == (1, 7) and torch.isfinite(out["boxes"]).all()

@@ -19,9 +19,10 @@ from pyquaternion import Quaternion
 
 from models.boxes import normalize_angle, points_in_boxes
 from models.classes import SUPER_CLASSES
-from models.inputs import GroundingSample, collate, front_camera_mask
+from models.inputs import GroundingSample, collate, front_camera_mask, paint_points
 from training.data.augment import GlobalScaleTranslate
-from training.data.nuscenes import Talk2CarDataset, find_version, lidar_box_both_ways, load_nuscenes, read_lidar_points
+from training.data.nuscenes import (Talk2CarDataset, find_version, lidar_box_both_ways, load_nuscenes, read_image,
+                                    read_lidar_points)
 from training.data.talk2car import load_commands
 
 REPO = Path(__file__).resolve().parents[1]
@@ -89,6 +90,32 @@ def test_front_camera_mask_on_real_calibration(nuscenes_samples_dir):
     np.testing.assert_array_equal(mask, expected)
     assert 1000 < mask.sum() < len(points) // 2  # the front camera sees a slice of the sweep
     assert (points[mask, 1] > 0).all()  # everything kept is ahead of the car (y forward)
+
+
+def test_paint_points_on_the_real_sweep_take_the_pixel_the_devkit_projects_to(nuscenes_samples_dir):
+    """Oracle: the devkit's view_points on the real calibration, then the JPEG's pixel; a half-size copy of the
+    frame is read at half the pixel coordinates; points behind or outside the camera are black."""
+    info = json.loads(next(nuscenes_samples_dir.glob("*_info.json")).read_text())["data_list"][0]
+    cam = info["images"]["CAM_FRONT"]
+    points = read_lidar_points(nuscenes_samples_dir / info["lidar_points"]["lidar_path"], "real")
+    image = read_image(nuscenes_samples_dir / cam["img_path"], "real")
+    lidar2cam, intrinsic = np.array(cam["lidar2cam"]), np.array(cam["cam2img"])
+    painted = paint_points(points, image, lidar2cam, intrinsic, (1600, 900))
+    assert painted.shape == (len(points), 8) and painted.dtype == np.float32
+    np.testing.assert_array_equal(painted[:, :5], points)
+    cam_xyz = points[:, :3].astype(np.float64) @ lidar2cam[:3, :3].T + lidar2cam[:3, 3]
+    uv = view_points(cam_xyz.T, intrinsic, normalize=True)[:2].T
+    seen = (cam_xyz[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < 1600) & (uv[:, 1] >= 0) & (uv[:, 1] < 900)
+    assert 1000 < seen.sum() < len(points) // 2
+    pixel = np.floor(uv[seen]).astype(int)
+    np.testing.assert_allclose(painted[seen, 5:], image[pixel[:, 1], pixel[:, 0]] / 255.0, atol=1e-6)
+    assert (painted[~seen, 5:] == 0).all() and painted[seen, 5:].max() > 0.5
+    half = image[::2, ::2]
+    np.testing.assert_allclose(paint_points(points, half, lidar2cam, intrinsic, (1600, 900))[seen, 5:],
+                               half[pixel[:, 1] // 2, pixel[:, 0] // 2] / 255.0, atol=1e-6)
+    assert (paint_points(points, None, lidar2cam, intrinsic, (1600, 900))[:, 5:] == 0).all()
+    with pytest.raises(ValueError, match="uint8"):
+        paint_points(points, image.astype(np.float32), lidar2cam, intrinsic, (1600, 900))
 
 
 def test_grounding_sample_validates():
@@ -165,6 +192,20 @@ def test_image_and_lidar2cam(val_set, nusc):
     mine = (cam[:, 2] > 0) & front_camera_mask(xyz, sample.lidar2cam, sample.cam_intrinsic,
                                                 (cam_sd["width"], cam_sd["height"]))
     np.testing.assert_array_equal(mine, _devkit_in_image(nusc, xyz, cam_sd, nusc.get("sample_data", sample.lidar_token)))
+
+
+def test_painted_loader_appends_the_frames_colours_before_augmenting(sim_dataroot, val_file, val_set, nusc):
+    painted = Talk2CarDataset(sim_dataroot, val_file, nusc=nusc, paint_points=True)
+    sample, plain = painted[0], val_set[0]
+    assert sample.image is None and sample.points.shape[1] == plain.points.shape[1] + 3
+    np.testing.assert_array_equal(sample.points[:, :5], plain.points)
+    np.testing.assert_array_equal(sample.points, paint_points(plain.points, plain.image, plain.lidar2cam,
+                                                              plain.cam_intrinsic, plain.image.shape[1::-1]))
+    assert sample.points[:, 5:].std(axis=0).min() > 0.02  # a real picture: the colours vary over the points
+    augmented = Talk2CarDataset(sim_dataroot, val_file, nusc=nusc, paint_points=True, seed=0,
+                                augment=GlobalScaleTranslate(translate_std=(1.0, 1.0, 0.0)))[0]
+    np.testing.assert_array_equal(augmented.points[:, 5:], sample.points[:, 5:])  # colours move with their points
+    assert not np.allclose(augmented.points[:, :3], sample.points[:, :3])
 
 
 def test_sweeps_match_devkit_multisweep(sim_dataroot, nusc):

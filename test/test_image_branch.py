@@ -5,6 +5,7 @@ grounding (models.attributes: weak colour labels from the command, the cell scor
 from __future__ import annotations
 
 import copy
+from dataclasses import replace
 import json
 import logging
 import math
@@ -18,7 +19,7 @@ from models.attributes import AttributeGrounding, AttributeVocabulary
 from models.checkpoint import load_model
 from models.image_encoder import RESNET_DEPTHS, ResNetImageEncoder, resnet_config
 from models.image_lifting import ImageBEVBranch, PseudoCubeLifting
-from models.inputs import GroundingSample, collate, front_camera_mask, project_to_image
+from models.inputs import GroundingSample, collate, front_camera_mask, paint_points, project_to_image
 from training.checkpoint import build_model, save_model
 from training.data.augment import GlobalScaleTranslate
 
@@ -506,3 +507,69 @@ def test_attributes_need_the_image_branch():
     config["model"]["attributes"] = {"words": WORDS, "colour": 3}
     with pytest.raises(ValueError, match="model.attributes"):
         build_model(config)
+
+
+def painted_config() -> dict:
+    """No image branch: the colours reach the model only on the points (data.paint_points), and attribute
+    grounding reads them there (model.attributes.painted_columns)."""
+    config = tiny_config()
+    del config["model"]["image_encoder"], config["model"]["image_lifting"]
+    config["data"] = {"paint_points": True, "front_camera_filter": False}
+    config["model"]["attributes"] = {"words": WORDS, "hidden": 16, "painted_columns": [5, 6, 7]}
+    return config
+
+
+def painted(sample: GroundingSample) -> GroundingSample:
+    return replace(sample, points=paint_points(sample.points, sample.image, sample.lidar2cam, sample.cam_intrinsic,
+                                               (WIDTH, HEIGHT)), image=None)
+
+
+def test_painted_colour_map_is_the_max_over_each_cells_points():
+    """Oracle: a Python loop over the points of each head cell, with the point net set to pass r, g, b, z/4."""
+    from models.attributes import PaintedColourBEV
+
+    colour_map = PaintedColourBEV([5, 6, 7], origin=(-4.0, 0.0), cell_size=(1.0, 1.0), channels=4).eval()
+    with torch.no_grad():
+        colour_map.point_net[0].weight.copy_(torch.eye(4))
+    bn = colour_map.point_net[1]
+    rng = np.random.default_rng(0)
+    clouds = [np.concatenate([rng.uniform([-5, -1, -2], [5, 7, 2], (n, 3)), rng.uniform(0, 1, (n, 5))], 1)
+              .astype(np.float32) for n in (300, 40)]
+    out = colour_map([torch.from_numpy(c) for c in clouds], (6, 8)).detach().numpy()
+    assert out.shape == (2, 4, 6, 8)
+    expected = np.zeros_like(out)
+    for i, cloud in enumerate(clouds):
+        for p in cloud:
+            col, row = int(np.floor(p[0] + 4.0)), int(np.floor(p[1]))
+            if 0 <= col < 8 and 0 <= row < 6:
+                value = np.maximum(np.r_[p[5:8], p[2] / 4.0] / np.sqrt(1.0 + bn.eps), 0.0)
+                expected[i, :, row, col] = np.maximum(expected[i, :, row, col], value)
+    np.testing.assert_allclose(out, expected, atol=1e-6)
+    with pytest.raises(ValueError, match="data.paint_points"):
+        colour_map([torch.zeros(4, 5)], (6, 8))
+
+
+def test_painted_points_let_attribute_grounding_pick_the_named_colour(tmp_path):
+    """Identical points in two layouts x two commands; the image is gone from the batch and only its colours,
+    riding on the points, say which object is red: attribute grounding on them learns to pick the named one."""
+    scenes = [painted(two_colour_scene(np.random.default_rng(0), left, say)) for left in (True, False)
+              for say in ("red", "blue")]
+    assert all(np.array_equal(s.points[:, :5], scenes[0].points[:, :5]) for s in scenes)  # LiDAR cannot tell
+    assert scenes[0].points.shape[1] == 8 and not np.array_equal(scenes[0].points[:, 5:], scenes[2].points[:, 5:])
+    torch.manual_seed(0)
+    config = painted_config()
+    model = build_model(config).train()
+    batch = collate(scenes)
+    assert "images" not in batch
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    for _ in range(40):
+        optimizer.zero_grad()
+        out = model.loss(model(batch), batch)
+        out["loss"].backward()
+        optimizer.step()
+    assert out["attr_image_accuracy"] == 1.0
+    model.eval()
+    left = (model.predict(batch)["boxes"][:, 0] < 0).tolist()
+    assert left == [True, False, False, True]  # red left: red, blue; red right: red, blue
+    save_model(model, config, tmp_path / "ckpt")
+    torch.testing.assert_close(load_model(tmp_path / "ckpt").predict(batch)["boxes"], model.predict(batch)["boxes"])

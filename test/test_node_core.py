@@ -295,6 +295,48 @@ def test_front_camera_filter_uses_the_dataset_function(model, real_frame, caplog
     np.testing.assert_array_equal(by_param.ground(msg).box, result.box)
 
 
+def test_painted_checkpoint_paints_with_the_loaders_function_on_the_real_frame(real_frame, nuscenes_samples_dir,
+                                                                                 caplog):
+    """data.paint_points: the node colours the filtered points from the Image nearest in time, exactly as the
+    offline loader does (same function, real sweep + its real CAM_FRONT JPEG); without an image they are black."""
+    from models.inputs import front_camera_mask, paint_points
+    from training.checkpoint import build_model
+    from training.data.nuscenes import read_image
+
+    caplog.set_level(logging.WARNING, logger="lidar_grounding_ros")
+    config = json.loads(json.dumps(TINY_CONFIG))
+    config["data"] = {"front_camera_filter": True, "paint_points": True}
+    config["model"]["attributes"] = {"painted_columns": [5, 6, 7]}  # mssg_paint_sim's colour path
+    torch.manual_seed(0)
+    painted_model = build_model(config).eval()
+    core = GrounderCore(painted_model, config, GrounderParams(lidar_to_camera=real_frame["lidar2cam"].ravel().tolist(), track=False))
+    assert core.uses_image and not core.image_in_batch
+    core.warm_up()
+    core.set_command("the white car")
+    header = messages.make_header(T, 1, "CAM_FRONT")
+    core.set_camera_info(messages.camera_info_msg(T, header, real_frame["intrinsic"], 1600, 900))
+    msg = cloud(real_frame["points"])
+    mask = front_camera_mask(real_frame["points"], real_frame["lidar2cam"], real_frame["intrinsic"], (1600, 900))
+    black = core.ground(msg)  # no image yet: grounded with black points, said once
+    assert "black painted points" in caplog.text
+    unpainted = paint_points(real_frame["points"][mask], None, np.eye(4), np.eye(3), (1, 1))
+    np.testing.assert_allclose(black.box, direct_prediction(painted_model, unpainted, "the white car")[0], atol=1e-5)
+    jpeg = next(nuscenes_samples_dir.glob("*__CAM_FRONT__*.jpg"))
+    image = read_image(jpeg, "real")
+    core.add_image(messages.image_msg(T, messages.make_header(T, msg.header.stamp.sec * 10**9
+                                                              + msg.header.stamp.nanosec, "CAM_FRONT"), image))
+    fed, predict = [], core._predict
+    core._predict = lambda batch, *args: fed.append(batch) or predict(batch, *args)
+    result = core.ground(msg)
+    offline = paint_points(real_frame["points"][mask], image, real_frame["lidar2cam"], real_frame["intrinsic"],
+                           (1600, 900))
+    np.testing.assert_array_equal(fed[0]["points"][0].numpy(), offline)
+    assert "images" not in fed[0] and offline[:, 5:].max() > 0.5  # the colours, not the frame, reach the model
+    box, score = direct_prediction(painted_model, offline, "the white car")
+    np.testing.assert_allclose(result.box, box, atol=1e-5)
+    assert abs(result.score - score) < 1e-5
+
+
 def test_low_score_publishes_delete(model, real_frame, caplog):
     caplog.set_level(logging.INFO, logger="lidar_grounding_ros")
     core = make_core(model, min_score=0.99)

@@ -93,12 +93,17 @@ def row_name(config_name: str, checkpoint: str | None) -> str:
 
 
 def _frame_points(frame: dict, config: dict) -> np.ndarray:
-    from models.inputs import front_camera_mask
+    """The real sweep as the config's loader would give it: front-camera filter, painted from the real image."""
+    from models.inputs import front_camera_mask, paint_points
 
     points = frame["points"]
-    if bool(config.get("data", {}).get("front_camera_filter", True)):
+    data_cfg = config.get("data", {})
+    if bool(data_cfg.get("front_camera_filter", True)):
         points = points[front_camera_mask(points, frame["lidar2cam"], frame["intrinsic"],
                                           (frame["width"], frame["height"]))]
+    if bool(data_cfg.get("paint_points", False)):
+        points = paint_points(points, load_real_image(frame)["image"], frame["lidar2cam"], frame["intrinsic"],
+                              (frame["width"], frame["height"]))
     return points
 
 

@@ -19,6 +19,7 @@ load is the slow part).
       augment: {scale_range: [0.95, 1.05], translate_std: [0.5, 0.5, 0.2]}   # train only; null disables
       all_boxes: false              # detector: every annotated object of the keyframe (sample.all_boxes)
       unique_keyframes: false       # detector: one command per keyframe (train split only)
+      paint_points: false           # append CAM_FRONT's r, g, b to each point (models.inputs.paint_points)
       dev_fraction: 0               # > 0: hold out this share of the train file's scenes as split "dev"
 
 The dev split is how checkpoints are selected without touching val (the split the paper reports). With
@@ -49,7 +50,7 @@ class Talk2CarNuScenes:
     """Talk2Car command files on a nuScenes-format dataroot; the tables are loaded on first use, once."""
 
     KEYS = ("type", "dataroot", "version", "train_commands", "val_commands", "front_camera_filter", "load_image",
-            "n_sweeps", "augment", "all_boxes", "unique_keyframes", "dev_fraction")
+            "n_sweeps", "augment", "all_boxes", "unique_keyframes", "dev_fraction", "paint_points")
 
     def __init__(self, config: dict, dataroot: str | Path | None = None, version: str | None = None):
         data_cfg = config.setdefault("data", {})
@@ -116,7 +117,8 @@ class Talk2CarNuScenes:
             load_image=bool(cfg.get("load_image", False)), n_sweeps=int(cfg.get("n_sweeps", 0)),
             augment=call_with_config(GlobalScaleTranslate, "data.augment", **aug_cfg) if aug_cfg else None,
             seed=self.seed if aug_cfg else None, with_all_boxes=bool(cfg.get("all_boxes", False)),
-            unique_keyframes=bool(cfg.get("unique_keyframes", False)) and name == "train")
+            unique_keyframes=bool(cfg.get("unique_keyframes", False)) and name == "train",
+            paint_points=bool(cfg.get("paint_points", False)))
 
 
 def dev_fraction_of(data_cfg: dict) -> float:

@@ -24,7 +24,7 @@ from PIL import Image
 from pyquaternion import Quaternion
 
 from models.boxes import from_nuscenes_box
-from models.inputs import GroundingSample, front_camera_mask
+from models.inputs import GroundingSample, front_camera_mask, paint_points
 from training.data.talk2car import Talk2CarCommand, load_commands, split_by_super_class
 
 log = logging.getLogger(__name__)
@@ -206,7 +206,7 @@ class Talk2CarDataset(torch.utils.data.Dataset):
                  version: Optional[str] = None, nusc: Optional[NuScenes] = None,
                  front_camera_filter: bool = True, load_image: bool = False, n_sweeps: int = 0,
                  augment: Optional[Augment] = None, seed: Optional[int] = None, with_all_boxes: bool = False,
-                 unique_keyframes: bool = False):
+                 unique_keyframes: bool = False, paint_points: bool = False):
         if not isinstance(n_sweeps, int) or n_sweeps < 0:
             raise ValueError(f"n_sweeps must be a non-negative int, got {n_sweeps!r}")
         if augment is not None and not callable(augment):
@@ -229,6 +229,7 @@ class Talk2CarDataset(torch.utils.data.Dataset):
                  ", ".join(sorted({c.obj_name for c in dropped})) or "none")
         self.front_camera_filter = front_camera_filter
         self.load_image = load_image
+        self.paint_points = bool(paint_points)
         self.n_sweeps = n_sweeps
         self.with_all_boxes = bool(with_all_boxes)
         self.augment = augment
@@ -326,12 +327,16 @@ class Talk2CarDataset(torch.utils.data.Dataset):
                                                          self.nusc.get("sample_data", sample["data"][LIDAR_CHANNEL]))
         return cache[sample_token]
 
-    def points_of(self, key: "_Keyframe") -> np.ndarray:
-        """A keyframe's points as ``__getitem__`` gives them (sweeps, then the front-camera filter; no
-        augmentation)."""
+    def points_of(self, key: "_Keyframe", image: Optional[np.ndarray] = None) -> np.ndarray:
+        """A keyframe's points as ``__getitem__`` gives them (sweeps, the front-camera filter, with
+        ``paint_points`` the colours of ``image``, read when not given; no augmentation)."""
         points = self._read_points(key)
         if self.front_camera_filter:
             points = points[front_camera_mask(points, key.lidar2cam, key.cam_intrinsic, key.image_size)]
+        if self.paint_points:
+            if image is None:
+                image = read_image(key.image_path, key.cam_token)
+            points = paint_points(points, image, key.lidar2cam, key.cam_intrinsic, key.image_size)
         return points
 
     def set_epoch(self, epoch: int) -> None:
@@ -342,13 +347,6 @@ class Talk2CarDataset(torch.utils.data.Dataset):
         if self.seed is None:
             return np.random.default_rng()
         return np.random.default_rng((self.seed, self.epoch, index))
-
-    def load_points(self, index: int) -> np.ndarray:
-        """The keyframe's points (+ past sweeps and time lag), LiDAR frame, before any filter."""
-        try:
-            return self._read_points(self._keyframes[index])
-        except FileNotFoundError as exc:
-            raise FileNotFoundError(f"{exc}, needed by command {self.commands[index].command_token}") from None
 
     def _read_points(self, key: _Keyframe) -> np.ndarray:
         points = read_lidar_points(key.lidar_path, key.lidar_token)
@@ -368,15 +366,11 @@ class Talk2CarDataset(torch.utils.data.Dataset):
             raise IndexError(f"index {index} out of range for {len(self)} commands")
         index %= len(self)
         command, key = self.commands[index], self._keyframes[index]
-        points = self.load_points(index)
-        if self.front_camera_filter:
-            points = points[front_camera_mask(points, key.lidar2cam, key.cam_intrinsic, key.image_size)]
-        image = None
-        if self.load_image:
-            try:
-                image = read_image(key.image_path, key.cam_token)
-            except FileNotFoundError as exc:
-                raise FileNotFoundError(f"{exc}, needed by command {command.command_token}") from None
+        try:
+            image = read_image(key.image_path, key.cam_token) if self.load_image else None
+            points = self.points_of(key, image)
+        except FileNotFoundError as exc:
+            raise FileNotFoundError(f"{exc}, needed by command {command.command_token}") from None
         sample = GroundingSample(
             command_token=command.command_token, command=command.command, points=points,
             box=self.boxes[index].astype(np.float32), category=self.categories[index], tags=list(command.tags),

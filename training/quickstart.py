@@ -138,7 +138,7 @@ def _main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m training.quickstart", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("runs/quickstart"), help="output folder")
-    p.add_argument("--config", default="mssg_late_sim.yaml",
+    p.add_argument("--config", default="mssg_paint_sim.yaml",
                    help="training config (mssg_late_sim: the most accurate per CPU-second; mssg_late_img_sim: + the "
                         "camera, better on colour commands, worse on relations; mssg_sim: the paper's order)")
     p.add_argument("--seed", type=int, default=0, help="simulator seed")

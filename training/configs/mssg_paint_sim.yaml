@@ -8,3 +8,4 @@ model:
   attributes:           # weak labels: each command's first colour word (no annotation needed)
     words: [white, black, silver, "grey|gray", red, blue, green, yellow, orange, brown]
     painted_columns: [5, 6, 7]   # r, g, b after x, y, z, intensity, ring
+    painted_pool: 3              # each cell also sees its 8 neighbours' colours (a car's sides around its centre)

@@ -81,13 +81,20 @@ class AttributeGrounding(nn.Module):
         self.colour_map: PaintedColourBEV | None = None  # build_attributes sets it for painted points
         self.fuse_colour = False  # the painted colour map also joins the fusion's BEV maps
 
-    def forward(self, image_bev: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, image_bev: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor,
+                cloud_index: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """``image_bev`` is per cloud (C, ...) and ``cloud_index`` (B,) gives each command's cloud (None: one
+        command per cloud): the cells' colour does not depend on the command, so the image head runs once per
+        cloud and its output is gathered per command."""
         cell_logits = self.image_head(image_bev)
+        log_p = torch.log_softmax(cell_logits.float(), dim=1)                     # (C, K, H, W)
+        if cloud_index is not None:
+            index = cloud_index.to(cell_logits.device)
+            cell_logits, log_p = cell_logits[index], log_p[index]                 # (B, K, H, W)
         attention = self.token_attention(tokens).squeeze(-1).masked_fill(~mask.to(tokens.device), float("-inf"))
         pooled = torch.einsum("bt,btc->bc", torch.softmax(attention, dim=1), tokens)
         text_logits = self.text_head(pooled)
         q = torch.softmax(text_logits.float(), dim=1)[:, :-1]                      # (B, K), "none" dropped
-        log_p = torch.log_softmax(cell_logits.float(), dim=1)                     # (B, K, H, W)
         score = self.scale * torch.einsum("bk,bkhw->bhw", q, log_p).unsqueeze(1)
         return {"attr_cell_logits": cell_logits, "attr_text_logits": text_logits, "attr_score": score}
 

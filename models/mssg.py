@@ -108,7 +108,7 @@ class MSSG(nn.Module):
             outputs = self.head(self.wsa(self.fusion([per_command(m, cloud_index) for m in bev_maps], text.pooled,
                                                      text.tokens, text.mask)))
         if self.attributes is not None:
-            attributes = self.attributes(per_command(colour, cloud_index), text.tokens, text.mask)
+            attributes = self.attributes(colour, text.tokens, text.mask, cloud_index)
             outputs["heatmap"] = outputs["heatmap"] + attributes.pop("attr_score").to(outputs["heatmap"].dtype)
             outputs.update(attributes)
         outputs.update(aux)

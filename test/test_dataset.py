@@ -21,8 +21,8 @@ from models.boxes import normalize_angle, points_in_boxes
 from models.classes import SUPER_CLASSES
 from models.inputs import GroundingSample, collate, front_camera_mask, paint_points
 from training.data.augment import GlobalScaleTranslate
-from training.data.nuscenes import (Talk2CarDataset, find_version, lidar_box_both_ways, load_nuscenes, read_image,
-                                    read_lidar_points)
+from training.data.nuscenes import (PAINT_REDUCE, Talk2CarDataset, find_version, lidar_box_both_ways, load_nuscenes,
+                                    read_image, read_lidar_points)
 from training.data.talk2car import load_commands
 
 REPO = Path(__file__).resolve().parents[1]
@@ -199,8 +199,12 @@ def test_painted_loader_appends_the_frames_colours_before_augmenting(sim_dataroo
     sample, plain = painted[0], val_set[0]
     assert sample.image is None and sample.points.shape[1] == plain.points.shape[1] + 3
     np.testing.assert_array_equal(sample.points[:, :5], plain.points)
-    np.testing.assert_array_equal(sample.points, paint_points(plain.points, plain.image, plain.lidar2cam,
+    quarter = read_image(painted.image_path(0), sample.cam_token, reduce=PAINT_REDUCE)  # the JPEG decoded at 1/4
+    assert quarter.shape == (plain.image.shape[0] // 4, plain.image.shape[1] // 4, 3)
+    np.testing.assert_array_equal(sample.points, paint_points(plain.points, quarter, plain.lidar2cam,
                                                               plain.cam_intrinsic, plain.image.shape[1::-1]))
+    full = paint_points(plain.points, plain.image, plain.lidar2cam, plain.cam_intrinsic, plain.image.shape[1::-1])
+    assert np.abs(sample.points[:, 5:] - full[:, 5:]).mean() < 0.03  # the node paints from the full frame
     assert sample.points[:, 5:].std(axis=0).min() > 0.02  # a real picture: the colours vary over the points
     augmented = Talk2CarDataset(sim_dataroot, val_file, nusc=nusc, paint_points=True, seed=0,
                                 augment=GlobalScaleTranslate(translate_std=(1.0, 1.0, 0.0)))[0]

@@ -111,3 +111,18 @@ def test_sweep_trains_one_run_per_value_and_resumes_without_retraining(sim_datar
     again = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and "0 of 2 values to train" in again.stderr
     assert (out / "model.loss.gamma=0.1" / "metrics.jsonl").read_text() == before
+
+
+def test_the_main_jobs_painted_config_trains_and_evaluates_from_the_cli(sim_dataroot, tmp_path):
+    """The quick start's default config end to end: the loader paints every point from the dataroot's JPEGs,
+    attribute grounding trains on them (its losses are logged), and the checkpoint grounds offline."""
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "training.train", "--config", "mssg_paint_sim.yaml", "--out", str(run), "--dataroot",
+           str(sim_dataroot), "--quiet", "--max-steps", "4", "--set", "eval.max_commands=8", "--set",
+           "train.log_every=1"]
+    subprocess.run(cmd, env=_env(), check=True, capture_output=True, timeout=600)
+    train = _records(run, "train")
+    assert len(train) == 4 and all("loss_attr_image" in r and "aux_loss" in r for r in train)
+    assert _records(run, "eval")[-1]["num_commands"] == 8
+    saved = json.loads((run / "model" / "config.json").read_text())
+    assert saved["data"]["paint_points"] and saved["model"]["attributes"]["painted_columns"] == [5, 6, 7]

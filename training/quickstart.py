@@ -5,7 +5,7 @@
 Steps (each skipped when its output already exists, so a rerun resumes):
 1. `python -m training.sim --out OUT/sim --train 16000 --commands-per-keyframe 6 12` (the embedded nuScenes-format
    dataroot: 4x the simulator's default scenes, twice its commands per train keyframe),
-2. `python -m training.train --config mssg_late_sim.yaml --out OUT/mssg --set train.steps=N`: the same wall time on
+2. `python -m training.train --config mssg_paint_sim.yaml --out OUT/mssg --set train.steps=N`: the same wall time on
    every machine. A short calibration run measures this machine's steps/s, and N fills what is left of
    `--budget-minutes` after simulating and before evaluating; N is printed, and `--max-steps N` reproduces the
    run exactly (no calibration) on any machine,
@@ -139,8 +139,8 @@ def _main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("runs/quickstart"), help="output folder")
     p.add_argument("--config", default="mssg_paint_sim.yaml",
-                   help="training config (mssg_late_sim: the most accurate per CPU-second; mssg_late_img_sim: + the "
-                        "camera, better on colour commands, worse on relations; mssg_sim: the paper's order)")
+                   help="training config (mssg_paint_sim: mssg_late_sim + the camera's colour painted on the points; "
+                        "mssg_late_sim: LiDAR only; mssg_late_img_sim: + a camera branch; mssg_sim: the paper's order)")
     p.add_argument("--seed", type=int, default=0, help="simulator seed")
     p.add_argument("--train-commands", type=int, default=DEFAULT_TRAIN_COMMANDS,
                    help="train commands to simulate (python -m training.sim --train): more scenes generalise better "

@@ -470,6 +470,23 @@ def two_colour_scene(rng, red_left: bool, say: str) -> GroundingSample:
                            box=box, image=image, cam_intrinsic=K, lidar2cam=l2c)
 
 
+def learns_the_named_colour_and_round_trips(model, config: dict, batch: dict, tmp_path) -> None:
+    """40 steps on the two-colour scenes; then the attribute head is right at every GT cell, the model picks the
+    named colour in both layouts, and a saved checkpoint predicts the same boxes."""
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    for _ in range(40):
+        optimizer.zero_grad()
+        out = model.loss(model(batch), batch)
+        out["loss"].backward()
+        optimizer.step()
+    assert out["attr_image_accuracy"] == 1.0
+    model.eval()
+    left = (model.predict(batch)["boxes"][:, 0] < 0).tolist()
+    assert left == [True, False, False, True]  # red left: red, blue; red right: red, blue
+    save_model(model, config, tmp_path / "ckpt")
+    torch.testing.assert_close(load_model(tmp_path / "ckpt").predict(batch)["boxes"], model.predict(batch)["boxes"])
+
+
 def test_attribute_branch_learns_to_pick_the_named_colour_and_round_trips(tmp_path):
     """Same points, two layouts x two commands: only "red"/"blue" against the image says which object."""
     torch.manual_seed(0)
@@ -483,19 +500,7 @@ def test_attribute_branch_learns_to_pick_the_named_colour_and_round_trips(tmp_pa
     out["loss"].backward()
     attr = [p for p in model.attributes.parameters()]
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in attr)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    for _ in range(40):
-        optimizer.zero_grad()
-        out = model.loss(model(batch), batch)
-        out["loss"].backward()
-        optimizer.step()
-    assert out["attr_image_accuracy"] == 1.0
-    model.eval()
-    left = (model.predict(batch)["boxes"][:, 0] < 0).tolist()
-    assert left == [True, False, False, True]  # red left: red, blue; red right: red, blue
-    save_model(model, config, tmp_path / "ckpt")
-    loaded = load_model(tmp_path / "ckpt")
-    torch.testing.assert_close(loaded.predict(batch)["boxes"], model.predict(batch)["boxes"])
+    learns_the_named_colour_and_round_trips(model, config, batch, tmp_path)
 
 
 def test_attributes_need_the_image_branch():
@@ -561,15 +566,4 @@ def test_painted_points_let_attribute_grounding_pick_the_named_colour(tmp_path):
     model = build_model(config).train()
     batch = collate(scenes)
     assert "images" not in batch
-    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    for _ in range(40):
-        optimizer.zero_grad()
-        out = model.loss(model(batch), batch)
-        out["loss"].backward()
-        optimizer.step()
-    assert out["attr_image_accuracy"] == 1.0
-    model.eval()
-    left = (model.predict(batch)["boxes"][:, 0] < 0).tolist()
-    assert left == [True, False, False, True]  # red left: red, blue; red right: red, blue
-    save_model(model, config, tmp_path / "ckpt")
-    torch.testing.assert_close(load_model(tmp_path / "ckpt").predict(batch)["boxes"], model.predict(batch)["boxes"])
+    learns_the_named_colour_and_round_trips(model, config, batch, tmp_path)

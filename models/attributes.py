@@ -22,8 +22,10 @@ collapsed it onto "none" within 100 steps.
 
 Keys (``model.attributes``): ``words`` (the vocabulary; ``"grey|gray"`` lists synonyms of one attribute;
 default :data:`COLOUR_WORDS`), ``hidden`` (32: width of the image head), ``scale`` (1.0: initial value of
-the learned score scale); ``painted_columns`` (the r, g, b columns of painted points, ``data.paint_points``) and
-``painted_channels`` (16) read the colour from the points (:class:`PaintedColourBEV`) instead of an image branch.
+the learned score scale); ``painted_columns`` (the r, g, b columns of painted points, ``data.paint_points``) reads
+the colour from the points (:class:`PaintedColourBEV`, ``painted_channels`` 16 wide, max-pooled over
+``painted_pool`` cells, 1) instead of an image branch, and ``painted_fusion`` (false) appends that map to the
+fusion's BEV maps too.
 """
 from __future__ import annotations
 

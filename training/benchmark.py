@@ -19,7 +19,8 @@ rows across machines and load.
 
 Each row runs in its own subprocess (so peak RSS is that model's, not the sum), with 2 threads, on the
 34,688-point LIDAR_TOP sweep in ../shared/data/nuscenes_samples (override with LIDAR_GROUNDING_SAMPLES).
-Timed: what the node does per cloud -- the front-camera filter (when the config has it) and
+Timed: what the node does per cloud -- the front-camera filter (when the config has it), painting (with
+``data.paint_points``) and
 `model.predict` for one command, with the real CAM_FRONT image and its calibration for configs with an
 image branch (`model.image_encoder`; the JPEG is decoded once, outside the timing) -- after warm-up. Weights are random unless --checkpoints is given:
 latency does not depend on the weights. GBD rows time detector + RoI pooling + matching end to end;
@@ -92,8 +93,10 @@ def row_name(config_name: str, checkpoint: str | None) -> str:
     return Path(config_name).stem if not checkpoint else Path(checkpoint).parent.name
 
 
-def _frame_points(frame: dict, config: dict) -> np.ndarray:
-    """The real sweep as the config's loader would give it: front-camera filter, painted from the real image."""
+def _frame_points(frame: dict, config: dict, image: np.ndarray | None = None) -> np.ndarray:
+    """The real sweep as the node gives it to the model: the front-camera filter, and with ``data.paint_points``
+    the colours of the real CAM_FRONT image (``image``, decoded once by the caller as the node's Image arrives
+    decoded; read here when not given)."""
     from models.inputs import front_camera_mask, paint_points
 
     points = frame["points"]
@@ -102,8 +105,8 @@ def _frame_points(frame: dict, config: dict) -> np.ndarray:
         points = points[front_camera_mask(points, frame["lidar2cam"], frame["intrinsic"],
                                           (frame["width"], frame["height"]))]
     if bool(data_cfg.get("paint_points", False)):
-        points = paint_points(points, load_real_image(frame)["image"], frame["lidar2cam"], frame["intrinsic"],
-                              (frame["width"], frame["height"]))
+        image = load_real_image(frame)["image"] if image is None else image
+        points = paint_points(points, image, frame["lidar2cam"], frame["intrinsic"], (frame["width"], frame["height"]))
     return points
 
 
@@ -177,14 +180,15 @@ def time_one(config_name: str, checkpoint: str | None, runs: int, warmup: int, t
     model_cfg = config.get("model", {})
     point_encoder = (model_cfg.get("detector") or model_cfg).get("point_encoder")  # GBD: its detector's
     image_inputs = load_real_image(frame) if config["model"].get("image_encoder") is not None else {}
+    paint_image = load_real_image(frame)["image"] if config.get("data", {}).get("paint_points") else None
 
     text = runner.encode_text([COMMAND]) if runner is not None else None
 
     def frame_once(cached: bool = True):
         """What the node does per cloud: the front-camera filter, the batch, the head maps (text features cached
         when the command arrived; ``cached=False``: encoded again, as before the cache) and the shared decode."""
-        sample = GroundingSample(command_token="bench", command=COMMAND, points=_frame_points(frame, config),
-                                 **image_inputs)
+        sample = GroundingSample(command_token="bench", command=COMMAND,
+                                 points=_frame_points(frame, config, paint_image), **image_inputs)
         batch = collate([sample])
         if runner is None:
             return model.predict(batch)

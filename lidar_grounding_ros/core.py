@@ -385,7 +385,7 @@ class GrounderCore:
         if self.n_sweeps:
             points = np.concatenate([points, np.zeros((len(points), 1))], axis=1)
         if self.paint_points:
-            points = paint_points(points, None, np.eye(4), np.eye(3), (1, 1))
+            points = self._paint(points, {})  # black, as without an image
         image_inputs = {}
         if self.image_in_batch:  # a grey nuScenes-sized frame, camera looking along +y, so the encoder warms up too
             image_inputs = {"image": np.full((900, 1600, 3), 128, np.uint8),

@@ -71,7 +71,8 @@ class AttributeGrounding(nn.Module):
     command logits (B, K + 1) and the heatmap score (B, 1, H, W)."""
 
     def __init__(self, image_channels: int, text_channels: int, words: Sequence[str] = COLOUR_WORDS,
-                 hidden: int = 32, scale: float = 1.0):
+                 hidden: int = 32, scale: float = 1.0, colour_map: "PaintedColourBEV | None" = None,
+                 fuse_colour: bool = False):
         super().__init__()
         self.vocabulary = AttributeVocabulary(words)
         k = len(self.vocabulary)
@@ -80,8 +81,8 @@ class AttributeGrounding(nn.Module):
         self.token_attention = nn.Linear(text_channels, 1)
         self.text_head = nn.Linear(text_channels, k + 1)
         self.scale = nn.Parameter(torch.tensor(float(scale)))
-        self.colour_map: PaintedColourBEV | None = None  # build_attributes sets it for painted points
-        self.fuse_colour = False  # the painted colour map also joins the fusion's BEV maps
+        self.colour_map = colour_map  # painted points' colour map, read in place of the image branch's
+        self.fuse_colour = bool(fuse_colour) and colour_map is not None  # it also joins the fusion's BEV maps
 
     def forward(self, image_bev: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor,
                 cloud_index: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
@@ -157,8 +158,11 @@ def build_attributes(cfg: dict | None, image_channels: int | None, text_channels
     if not isinstance(cfg, dict):
         raise ValueError(f"model.attributes must be a mapping (e.g. {{words: [red, blue]}}) or null, got {cfg!r}")
     cfg = dict(cfg)
+    for key in ("colour_map", "fuse_colour"):  # built here from the painted_* keys, never given directly
+        if key in cfg:
+            raise ValueError(f"model.attributes: unknown key {key!r} (use painted_columns / painted_fusion)")
     columns, channels = cfg.pop("painted_columns", None), cfg.pop("painted_channels", 16)
-    pool, fuse = cfg.pop("painted_pool", 1), bool(cfg.pop("painted_fusion", False))
+    pool, fuse = cfg.pop("painted_pool", 1), cfg.pop("painted_fusion", False)
     colour_map = None
     if columns is not None:
         colour_map = PaintedColourBEV(columns, *grid, channels=channels, pool=pool)
@@ -166,7 +170,5 @@ def build_attributes(cfg: dict | None, image_channels: int | None, text_channels
     elif image_channels is None:
         raise ValueError("model.attributes needs the image branch (model.image_encoder) or painted points "
                          "(model.attributes.painted_columns with data.paint_points): colour is only in the image")
-    attributes = call_with_config(AttributeGrounding, "model.attributes", image_channels, text_channels, **cfg)
-    attributes.colour_map = colour_map
-    attributes.fuse_colour = fuse and colour_map is not None
-    return attributes
+    return call_with_config(AttributeGrounding, "model.attributes", image_channels, text_channels, **cfg,
+                            colour_map=colour_map, fuse_colour=fuse)

@@ -179,8 +179,10 @@ def time_one(config_name: str, checkpoint: str | None, runs: int, warmup: int, t
     use_filter = bool(config.get("data", {}).get("front_camera_filter", True))
     model_cfg = config.get("model", {})
     point_encoder = (model_cfg.get("detector") or model_cfg).get("point_encoder")  # GBD: its detector's
-    image_inputs = load_real_image(frame) if config["model"].get("image_encoder") is not None else {}
-    paint_image = load_real_image(frame)["image"] if config.get("data", {}).get("paint_points") else None
+    painting = bool(config.get("data", {}).get("paint_points"))
+    camera = load_real_image(frame) if config["model"].get("image_encoder") is not None or painting else {}
+    image_inputs = camera if config["model"].get("image_encoder") is not None else {}
+    paint_image = camera["image"] if painting else None
 
     text = runner.encode_text([COMMAND]) if runner is not None else None
 

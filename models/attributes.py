@@ -12,17 +12,19 @@ often as MSSG does. Here both halves are supervised directly and meet in a fixed
 - the heatmap logit of every cell gains ``scale * sum_k q_k log p(k | cell)``: about 0 when the command
   names no attribute (``q`` on "none"), ``scale * log p(red | cell)`` when it says "red".
 
-Weak labels from the text alone (:class:`AttributeVocabulary`): the first attribute word of a command is
-taken to describe the referred object ("the red car behind the white van"), so the image head learns it at
-the GT centre cell and the text head learns to find it. No attribute annotation is needed, so the same
-recipe trains on real Talk2Car. training.losses adds both cross-entropies (weight
-``model.loss.attribute_weight``). The label is wrong when the word describes another object ("the car behind
-the white van": a third of the simulator's labels); telling the text head only "that word or none"
-collapsed it onto "none" within 100 steps.
+Weak labels from the text alone (:class:`AttributeVocabulary`): an attribute word of the command is taken to
+describe the referred object ("the red car behind the white van"), so the image head learns it at the GT
+centre cell and the text head learns to find it. No attribute annotation is needed, so the same recipe trains
+on real Talk2Car. training.losses adds both cross-entropies (weight ``model.loss.attribute_weight``).
+``label_rule`` "first" takes the first attribute word anywhere: wrong when it describes the relation's anchor
+("the car behind the white van": 214 of the 624 colour commands of a 2,000-command simulated dev split);
+"before_relation" labels such a command "none" (its colour word follows a relation word): 394 right, 8 lost to
+"none", none wrong on that split. Telling the text head only "that word or none" collapsed it onto "none"
+within 100 steps.
 
 Keys (``model.attributes``): ``words`` (the vocabulary; ``"grey|gray"`` lists synonyms of one attribute;
 default :data:`COLOUR_WORDS`), ``hidden`` (32: width of the image head), ``scale`` (1.0: initial value of
-the learned score scale); ``painted_columns`` (the r, g, b columns of painted points, ``data.paint_points``) reads
+the learned score scale), ``label_rule`` ("first" | "before_relation"); ``painted_columns`` (the r, g, b columns of painted points, ``data.paint_points``) reads
 the colour from the points (:class:`PaintedColourBEV`, ``painted_channels`` 16 wide, max-pooled over
 ``painted_pool`` cells, 1) instead of an image branch, and ``painted_fusion`` (false) appends that map to the
 fusion's BEV maps too.
@@ -40,12 +42,27 @@ from models.registry import call_with_config
 COLOUR_WORDS = ("white", "black", "silver", "grey|gray", "red", "blue", "green", "yellow", "orange", "brown")
 
 
-class AttributeVocabulary:
-    """Attribute words -> the index of the first one a command names (``len(words)`` = none)."""
+# Words that attach a second noun phrase to the first one ("the car *behind* the white van"): an attribute word
+# after one of them describes that other object (the relation's anchor), not the referred one.
+RELATION_WORDS = ("behind", "after", "before", "in front of", "ahead of", "back of", "between", "next to", "beside",
+                  "alongside", "near", "nearby", "close to", "by")
+LABEL_RULES = ("first", "before_relation")
 
-    def __init__(self, words: Sequence[str] = COLOUR_WORDS):
+
+class AttributeVocabulary:
+    """Attribute words -> the index of the one a command names for its referred object (``len(words)`` = none).
+
+    ``rule`` "first": the first attribute word anywhere; "before_relation": the first one unless a relation word
+    (:data:`RELATION_WORDS`) stands between the command's first noun phrase (its first determiner, or the
+    attribute word itself when it comes earlier) and it, i.e. unless it describes the relation's anchor
+    ("park behind the red car": red; "stay behind the car next to the red van": none)."""
+
+    def __init__(self, words: Sequence[str] = COLOUR_WORDS, rule: str = "first"):
         if isinstance(words, str) or not words:
             raise ValueError(f"model.attributes.words must be a non-empty list of words, got {words!r}")
+        if rule not in LABEL_RULES:
+            raise ValueError(f"model.attributes.label_rule must be one of {list(LABEL_RULES)}, got {rule!r}")
+        self.rule = rule
         self.words = [str(w).strip().lower() for w in words]
         if any(not w or not all(s.strip() for s in w.split("|")) for w in self.words):
             raise ValueError(f"model.attributes.words: empty word in {list(words)}")
@@ -61,9 +78,26 @@ class AttributeVocabulary:
         match = self._pattern.search(command.lower())
         return len(self.words) if match is None else self._index[match.group(1)]
 
+    def label(self, command: str) -> int:
+        """The attribute the command names for its referred object under ``rule``; ``len(self)``: none."""
+        text = command.lower()
+        match = self._pattern.search(text)
+        if match is None:
+            return len(self.words)
+        if self.rule == "before_relation":
+            determiner = _DETERMINER.search(text)
+            start = match.start() if determiner is None else min(match.start(), determiner.start())
+            if _RELATION.search(text, start, match.start()) is not None:
+                return len(self.words)
+        return self._index[match.group(1)]
+
     def labels(self, commands: Sequence[str]) -> torch.Tensor:
-        """(B,) long: each command's first attribute word, ``len(self)`` when it names none."""
-        return torch.tensor([self.first(c) for c in commands], dtype=torch.long)
+        """(B,) long: each command's attribute label (:meth:`label`), ``len(self)`` when it names none."""
+        return torch.tensor([self.label(c) for c in commands], dtype=torch.long)
+
+
+_DETERMINER = re.compile(r"\b(the|a|an|this|that)\b")
+_RELATION = re.compile(r"\b(" + "|".join(re.escape(w) for w in RELATION_WORDS) + r")\b")
 
 
 class AttributeGrounding(nn.Module):
@@ -71,10 +105,10 @@ class AttributeGrounding(nn.Module):
     command logits (B, K + 1) and the heatmap score (B, 1, H, W)."""
 
     def __init__(self, image_channels: int, text_channels: int, words: Sequence[str] = COLOUR_WORDS,
-                 hidden: int = 32, scale: float = 1.0, colour_map: "PaintedColourBEV | None" = None,
-                 fuse_colour: bool = False):
+                 hidden: int = 32, scale: float = 1.0, label_rule: str = "first",
+                 colour_map: "PaintedColourBEV | None" = None, fuse_colour: bool = False):
         super().__init__()
-        self.vocabulary = AttributeVocabulary(words)
+        self.vocabulary = AttributeVocabulary(words, label_rule)
         k = len(self.vocabulary)
         self.image_head = nn.Sequential(nn.Conv2d(image_channels, hidden, 3, padding=1, bias=False),
                                         nn.BatchNorm2d(hidden, eps=1e-3), nn.ReLU(), nn.Conv2d(hidden, k, 1))
@@ -138,11 +172,16 @@ class PaintedColourBEV(nn.Module):
             inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
             cells.append((i * h + row[inside]) * w + col[inside])
             features.append(torch.cat([p[inside][:, self.columns], p[inside, 2:3] / 4.0], dim=1))
-        x = self.point_net(torch.cat(features))
-        cells = torch.cat(cells)
-        out = x.new_zeros(len(points) * h * w, x.shape[1])  # ReLU output >= 0: empty cells stay 0
+        return self.pool_cells(torch.cat(features), torch.cat(cells), len(points), h, w)
+
+    def pool_cells(self, features: torch.Tensor, cells: torch.Tensor, clouds: int, h: int, w: int) -> torch.Tensor:
+        """Point inputs (N, 4: r, g, b, z/4) and their flat cells (N,) in [0, clouds*h*w] -> (clouds, C, h, w); the
+        extra cell ``clouds*h*w`` takes the points outside the grid and is dropped (the exported graph gets every
+        point, with that cell from ``models.backends.PaintedCells``)."""
+        x = self.point_net(features)
+        out = x.new_zeros(clouds * h * w + 1, x.shape[1])  # ReLU output >= 0: empty cells stay 0
         out = out.scatter_reduce(0, cells[:, None].expand(-1, x.shape[1]), x, "amax", include_self=True)
-        out = out.view(len(points), h, w, -1).permute(0, 3, 1, 2).contiguous()
+        out = out[: clouds * h * w].view(clouds, h, w, -1).permute(0, 3, 1, 2).contiguous()
         if self.pool > 1:  # each cell also sees its neighbours' colours: a car's sides around its centre cell
             out = nn.functional.max_pool2d(out, self.pool, stride=1, padding=self.pool // 2)
         return out

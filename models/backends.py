@@ -107,6 +107,43 @@ class PillarVoxelizer:
         return voxels, mask, coords
 
 
+class PaintedCells:
+    """numpy twin of ``models.attributes.PaintedColourBEV``'s point inputs, for the exported frame graph.
+
+    Painted points (N, C) -> ``painted`` (N, 4) float32 (r, g, b, z / 4) and ``painted_cells`` (N,) int64: each
+    point's flat cell on the head's grid (row * w + column, the same float32 floor as the torch module), ``h * w``
+    for a point outside it (a cell the graph drops, as the torch module drops the point)."""
+
+    def __init__(self, columns: Sequence[int], origin: Sequence[float], cell_size: Sequence[float],
+                 shape: Sequence[int]):
+        self.columns = [int(c) for c in columns]
+        self.origin = [float(v) for v in origin][:2]
+        self.cell_size = [float(v) for v in cell_size][:2]
+        self.shape = [int(v) for v in shape]
+
+    @classmethod
+    def from_manifest(cls, spec: dict) -> "PaintedCells":
+        return cls(spec["columns"], spec["origin"], spec["cell_size"], spec["shape"])
+
+    def to_manifest(self) -> dict:
+        return {"columns": self.columns, "origin": self.origin, "cell_size": self.cell_size, "shape": self.shape}
+
+    def __call__(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        points = np.asarray(points)
+        need = max(self.columns) + 1
+        if points.ndim != 2 or points.shape[1] < need:
+            raise ValueError(f"points must be (N, >={need}) with r, g, b in columns {self.columns} "
+                             f"(data.paint_points), got {points.shape}")
+        h, w = self.shape
+        xy = points[:, :2].astype(np.float32)
+        col = np.floor((xy[:, 0] - np.float32(self.origin[0])) / np.float32(self.cell_size[0])).astype(np.int64)
+        row = np.floor((xy[:, 1] - np.float32(self.origin[1])) / np.float32(self.cell_size[1])).astype(np.int64)
+        inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        cells = np.where(inside, row * w + col, h * w).astype(np.int64)
+        features = np.concatenate([points[:, self.columns], points[:, 2:3] / 4.0], axis=1).astype(np.float32)
+        return features, cells
+
+
 class TextTokenizer:
     """The checkpoint's fast tokenizer from its ``tokenizer.json`` (the ``tokenizers`` package, no transformers),
     truncated to ``max_length`` tokens as the torch text encoder's. Called like a transformers tokenizer for the
@@ -189,6 +226,8 @@ class ExportedBackend:
         self.config = self.manifest["config"]
         self.threads = int(threads)
         self.voxelizer = PillarVoxelizer.from_manifest(self.manifest["voxelizer"])
+        painted = self.manifest.get("painted")  # attribute grounding on painted points
+        self.painter = None if painted is None else PaintedCells.from_manifest(painted)
         text = self.manifest["text_encoder"]
         self.max_length = int(text["max_length"])
         self.tokenizer = TextTokenizer(self.folder / text.get("tokenizer", TOKENIZER), self.max_length)
@@ -272,6 +311,8 @@ class ExportedBackend:
             if words:
                 inputs["text_tokens"] = np.ascontiguousarray(tokens[rows])
                 inputs["text_mask"] = np.ascontiguousarray(token_mask[rows])
+            if self.painter is not None:
+                inputs["painted"], inputs["painted_cells"] = self.painter(cloud)
             with self._frame_lock:
                 outputs = self._run(self._frame, inputs)
             for j, row in enumerate(rows):
@@ -353,7 +394,7 @@ class OpenVINOBackend(ExportedBackend):
         if graph["dynamic"] is not None:  # the text graph (dynamic token count)
             compiled, request = graph["dynamic"]
         else:
-            inputs = self._pad_words(self._pad_pillars(inputs))
+            inputs = self._pad_words(self._pad_points(self._pad_pillars(inputs)))
             shapes = {name: list(value.shape) for name, value in inputs.items()}
             key = tuple(tuple(shape) for shape in shapes.values())  # the shapes it is compiled for
             if key not in graph["static"]:
@@ -388,6 +429,20 @@ class OpenVINOBackend(ExportedBackend):
         return {**inputs, "voxels": np.concatenate([voxels, np.zeros((pad, *voxels.shape[1:]), voxels.dtype)]),
                 "voxel_mask": np.concatenate([mask, np.zeros((pad, mask.shape[1]), mask.dtype)]),
                 "voxel_coords": np.concatenate([coords, np.repeat(filler, pad, axis=0)])}
+
+    def _pad_points(self, inputs: dict) -> dict:
+        """Painted points padded up to a power of two (>= MIN_PILLAR_BUCKET) with black points in the cell the
+        graph drops (exact), so clouds of similar size share one compiled shape."""
+        if "painted" not in inputs:
+            return inputs
+        painted, cells = inputs["painted"], inputs["painted_cells"]
+        bucket = max(self.MIN_PILLAR_BUCKET, 1 << int(np.ceil(np.log2(max(len(painted), 1)))))
+        pad = bucket - len(painted)
+        if not pad:
+            return inputs
+        h, w = self.painter.shape
+        return {**inputs, "painted": np.concatenate([painted, np.zeros((pad, painted.shape[1]), painted.dtype)]),
+                "painted_cells": np.concatenate([cells, np.full(pad, h * w, cells.dtype)])}
 
     def describe(self) -> str:
         import openvino as ov

@@ -20,14 +20,19 @@ What runs where (the exported backends, ``models.backends``):
   ``heatmap`` (B, 1, H, W) logits, ``offset``, ``z``, ``size``, ``rot`` (the maps of ``MSSG.forward``).
   B commands share the cloud (the text vector broadcasts over the one BEV map). With
   ``model.fusion.word_attention`` it also takes the text graph's ``text_tokens`` (B, W, C) and ``text_mask``
-  (B, W) bool (W dynamic; the commands' tokens zero-padded to the longest, the padding masked).
+  (B, W) bool (W dynamic; the commands' tokens zero-padded to the longest, the padding masked). With attribute
+  grounding on painted points (``model.attributes.painted_columns``, the main job's ``mssg_paint_sim``) it takes
+  the tokens too (the attribute text head pools them) and ``painted`` (N, 4) float32 (each point's r, g, b, z / 4)
+  with ``painted_cells`` (N,) int64 (its flat cell on the head's grid, ``h * w`` outside it), from numpy
+  (``models.backends.PaintedCells``); N (every point of the cloud) is dynamic. Inside the graph: the colour
+  map (point net, ScatterElements max to the cells, max-pool) and the attribute score added to the heatmap.
 - **Decoding** (torch, ``CenterGridCoder.decode_grounding``), after the graph and shared with the torch
   backend, so a heatmap prior (``logit_bonus``) applies to every backend alike.
 
 Not exportable (``ExportError``, a ValueError, naming the reason): VoxelNet (spconv sparse 3D convolutions
 have no ONNX / OpenVINO operator; retrain with pillars), GBD and the detector (not single-shot grounders:
-proposals, RoI pooling and NMS), MSSG + Img / attribute grounding (the image branch is not exported yet), a Bi-GRU
-text encoder (torch.export fixes its token count).
+proposals, RoI pooling and NMS), MSSG + Img and attribute grounding on its map (the image branch is not exported
+yet), a Bi-GRU text encoder (torch.export fixes its token count).
 
 Files of an exported folder: ``manifest.json`` (format, graphs with input/output names, dtypes and shapes,
 the voxelizer and grid, the config it came from, the source weights' hash, tool versions),
@@ -51,15 +56,25 @@ EXPORT_VERSION = 1
 FORMATS = ("onnx", "openvino")
 OPSET = 18
 FRAME_INPUTS = ("voxels", "voxel_mask", "voxel_coords", "text_pooled")
-FRAME_WORD_INPUTS = ("text_tokens", "text_mask")  # also, with model.fusion.word_attention
+FRAME_WORD_INPUTS = ("text_tokens", "text_mask")  # also, with model.fusion.word_attention or model.attributes
+FRAME_PAINTED_INPUTS = ("painted", "painted_cells")  # also, with model.attributes.painted_columns
 TEXT_INPUTS = ("input_ids", "attention_mask")
 TEXT_OUTPUTS = ("text_pooled", "text_tokens", "text_mask")
 HEAD_OUTPUTS = ("heatmap", "offset", "z", "size", "rot")
 
 
 def frame_word_inputs(config: dict) -> tuple:
-    """The frame graph's token inputs for ``config``: FRAME_WORD_INPUTS with word attention, else none."""
-    return FRAME_WORD_INPUTS if ((config.get("model") or {}).get("fusion") or {}).get("word_attention") else ()
+    """The frame graph's token inputs for ``config``: FRAME_WORD_INPUTS with word attention or attribute grounding
+    (its text head attention-pools the tokens), else none."""
+    model = config.get("model") or {}
+    needs_words = (model.get("fusion") or {}).get("word_attention") or model.get("attributes") is not None
+    return FRAME_WORD_INPUTS if needs_words else ()
+
+
+def frame_painted_inputs(config: dict) -> tuple:
+    """The frame graph's painted-point inputs for ``config``: FRAME_PAINTED_INPUTS with attribute grounding on
+    painted points (``model.attributes.painted_columns``), else none."""
+    return FRAME_PAINTED_INPUTS if ((config.get("model") or {}).get("attributes") or {}).get("painted_columns") else ()
 
 
 class ExportError(ValueError):
@@ -85,10 +100,11 @@ def exportable(config: dict) -> None:
                           "use a pillars config (e.g. mssg_lite_talk2car.yaml) or backend torch")
     if encoder != "pillars":
         raise ExportError(f"model.point_encoder.type {encoder!r} is not exported: only pillars")
-    if model.get("image_encoder") is not None or model.get("attributes") is not None:
-        raise ExportError("MSSG + Img (model.image_encoder) and attribute grounding (model.attributes, also on "
-                          "painted points) are not exported yet: the image branch, its pseudo-cube lifting and the "
-                          "colour maps run only with backend torch")
+    if model.get("image_encoder") is not None:
+        raise ExportError("MSSG + Img (model.image_encoder) is not exported yet: the image branch and its "
+                          "pseudo-cube lifting run only with backend torch (painted points, data.paint_points with "
+                          "model.attributes.painted_columns, bring the camera's colour to an exportable model; "
+                          "attribute grounding on the image branch needs that branch)")
     # model.aux_detection is a train-only head that predict never runs: exported without it
     text = (model.get("text_encoder") or {}).get("type")
     if text == "gru":
@@ -203,11 +219,13 @@ def _graph_modules():
                 clone._modules = dict(block._modules)
                 clone.attn = WindowAttentionGraph(block.attn, grid)
                 self.wsa.blocks.append(clone)
+            self.attributes = model.attributes  # None, or attribute grounding on painted points (exportable())
             self.ny, self.nx = encoder.bev_shape
             self.register_buffer("range_min", voxelizer.range_min.clone(), persistent=False)
             self.register_buffer("voxel", voxelizer.voxel.clone(), persistent=False)
 
-        def forward(self, voxels, voxel_mask, voxel_coords, text_pooled, text_tokens=None, text_mask=None):
+        def forward(self, voxels, voxel_mask, voxel_coords, text_pooled, text_tokens=None, text_mask=None,
+                    painted=None, painted_cells=None):
             # voxels (P, Np, F), voxel_mask (P, Np), voxel_coords (P, 2) (row, col; row ny = the padding pillar)
             xyz = voxels[:, :, :3]
             mask = voxel_mask.unsqueeze(2)
@@ -230,12 +248,22 @@ def _graph_modules():
             canvas = pooled.new_zeros(self.ny * self.nx + self.nx, pooled.shape[1])
             canvas = canvas.index_put((flat,), pooled)
             bev = canvas[: self.ny * self.nx].reshape(1, self.ny, self.nx, -1).permute(0, 3, 1, 2)
-            bev = self.bev_backbone(bev)
-            words = (text_tokens, text_mask)  # (None, None) unless model.fusion.word_attention
+            bev_maps = [self.bev_backbone(bev)]
+            colour = None
+            if self.attributes is not None:  # painted points -> colour map on the head's grid, as MSSG.forward
+                h, w = bev_maps[0].shape[2:]
+                colour = self.attributes.colour_map.pool_cells(painted, painted_cells, 1, h, w)
+                if self.attributes.fuse_colour:
+                    bev_maps.append(colour)
+            words = (text_tokens, text_mask)  # (None, None) without word attention or attribute grounding
             if getattr(self.fusion, "late", False):  # WSA on the command-free map, the text product after it
-                maps = self.head(self.fusion.modulate(self.wsa(self.fusion.project([bev])), text_pooled, *words))
+                maps = self.head(self.fusion.modulate(self.wsa(self.fusion.project(bev_maps)), text_pooled, *words))
             else:
-                maps = self.head(self.wsa(self.fusion([bev], text_pooled, *words)))
+                maps = self.head(self.wsa(self.fusion(bev_maps, text_pooled, *words)))
+            if self.attributes is not None:  # every command reads the one cloud's colour map
+                cloud_index = torch.zeros_like(text_mask[:, 0], dtype=torch.long)
+                score = self.attributes(colour, text_tokens, text_mask, cloud_index)["attr_score"]
+                maps["heatmap"] = maps["heatmap"] + score.to(maps["heatmap"].dtype)
             return tuple(maps[name] for name in HEAD_OUTPUTS)
 
     return TextGraph, FrameGraph
@@ -262,14 +290,30 @@ def _example_inputs(model):
     rng = np.random.default_rng(0)
     lo, hi = np.asarray(voxelizer.point_cloud_range[:3]), np.asarray(voxelizer.point_cloud_range[3:])
     n = 4096
-    extra = max(0, max(voxelizer.point_channels) + 1 - 5)  # time lag, painted colours, ...: in [0, 1)
+    painter = painted_cells_of(model)
+    columns = voxelizer.point_channels + (painter.columns if painter is not None else [])
+    extra = max(0, max(columns) + 1 - 5)  # time lag, painted colours, ...: in [0, 1)
     points = np.concatenate([rng.uniform(lo, hi, (n, 3)), rng.uniform(0, 255, (n, 1)), rng.integers(0, 32, (n, 1)),
                              rng.uniform(0, 1, (n, extra))], axis=1).astype(np.float32)
     points = np.concatenate([points, points[: n // 2] + 0.01], axis=0)  # several points per pillar
     voxels, mask, coords = voxelizer(points)
+    frame = {"voxels": voxels, "voxel_mask": mask, "voxel_coords": coords}
+    if painter is not None:
+        frame["painted"], frame["painted_cells"] = painter(points)
     tokens = model.tokenizer(["the car in front of us"], return_tensors="pt")
-    return ({k: torch.from_numpy(v) for k, v in (("voxels", voxels), ("voxel_mask", mask), ("voxel_coords", coords))},
+    return ({k: torch.from_numpy(v) for k, v in frame.items()},
             {"input_ids": tokens["input_ids"], "attention_mask": tokens["attention_mask"]})
+
+
+def painted_cells_of(model):
+    """The numpy painted-point inputs (``models.backends.PaintedCells``) of a model with attribute grounding on
+    painted points, else None."""
+    from models.backends import PaintedCells
+
+    colour_map = getattr(getattr(model, "attributes", None), "colour_map", None)
+    if colour_map is None:
+        return None
+    return PaintedCells(colour_map.columns, colour_map.origin, colour_map.cell_size, _head_grid(model))
 
 
 def _onnx_export(module, args: tuple, names_in, names_out, dynamic: dict, path: Path) -> None:
@@ -337,10 +381,14 @@ def export_model(model, config: dict, out_dir, fmt: str = "onnx", source: Option
                  {"input_ids": {1: tokens}, "attention_mask": {1: tokens}}, onnx_dir / "text.onnx")
     word_count = Dim("words", min=2, max=int(positions))
     word_dims = {name: {0: commands, 1: word_count} for name in words}
-    _onnx_export(frame_graph, (frame_inputs["voxels"], frame_inputs["voxel_mask"], frame_inputs["voxel_coords"],
-                               pooled, *word_args), FRAME_INPUTS + words, HEAD_OUTPUTS,
+    painted = frame_painted_inputs(config)
+    painted_points = Dim("points", min=1, max=1 << 24)
+    frame_args = (frame_inputs["voxels"], frame_inputs["voxel_mask"], frame_inputs["voxel_coords"], pooled, *word_args,
+                  *(frame_inputs[name] for name in painted))
+    _onnx_export(frame_graph, frame_args, FRAME_INPUTS + words + painted, HEAD_OUTPUTS,
                  {"voxels": {0: pillars}, "voxel_mask": {0: pillars}, "voxel_coords": {0: pillars},
-                  "text_pooled": {0: commands}, **word_dims}, onnx_dir / "frame.onnx")
+                  "text_pooled": {0: commands}, **word_dims, **{name: {0: painted_points} for name in painted}},
+                 onnx_dir / "frame.onnx")
     versions = {"torch": torch.__version__}
     import onnx
 
@@ -353,7 +401,7 @@ def export_model(model, config: dict, out_dir, fmt: str = "onnx", source: Option
     tokenizer_file = _save_tokenizer(model.tokenizer, out_dir)
     ny, nx = model.point_encoder.bev_shape
     with torch.no_grad():
-        head = frame_graph(*frame_inputs.values(), pooled, *word_args)
+        head = frame_graph(*frame_args)
     text_channels, point_features = int(pooled.shape[1]), int(frame_inputs["voxels"].shape[2])
     manifest = {
         "export_version": EXPORT_VERSION,
@@ -372,7 +420,9 @@ def export_model(model, config: dict, out_dir, fmt: str = "onnx", source: Option
                                  "voxel_coords": _spec(["pillars", 2], "int64"),
                                  "text_pooled": _spec(["commands", text_channels], "float32"),
                                  **({"text_tokens": _spec(["commands", "words", text_channels], "float32"),
-                                     "text_mask": _spec(["commands", "words"], "bool")} if words else {})},
+                                     "text_mask": _spec(["commands", "words"], "bool")} if words else {}),
+                                 **({"painted": _spec(["points", 4], "float32"),
+                                     "painted_cells": _spec(["points"], "int64")} if painted else {})},
                       "outputs": {name: _spec(["commands", *map(int, t.shape[1:])], "float32")
                                   for name, t in zip(HEAD_OUTPUTS, head)}},
         },
@@ -382,6 +432,7 @@ def export_model(model, config: dict, out_dir, fmt: str = "onnx", source: Option
                       "grid_size": voxelizer.grid_size},
         "grid": {"origin": list(model.coder.origin), "cell_size": list(model.coder.cell_size),
                  "shape": [int(s) for s in head[0].shape[2:]], "pillar_shape": [ny, nx]},
+        **({"painted": painted_cells_of(model).to_manifest()} if painted else {}),
         "text_encoder": {"type": (config["model"]["text_encoder"]).get("type"),
                          "max_length": int(model.text_encoder.max_length), "tokenizer": tokenizer_file},
         "opset": OPSET,

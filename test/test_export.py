@@ -4,7 +4,9 @@ Random weights give flat heatmaps (empty cells score alike), whose argmax ties m
 a session fixture trains a small pillars MSSG on a simulated dataroot first (BERT frozen: its text features
 are computed once per command, as the node's text cache does). Then on the real 34,688-point nuScenes sweep
 and on every simulated val keyframe (>= 30, all their commands in one grouped batch) each backend's box equals
-torch's to 1e-3 m / 1e-3 rad, its score to 1e-4, and the argmax cell is the same.
+torch's to 1e-3 m / 1e-3 rad, its score to 1e-4, and the argmax cell is the same. Two trained models: a tiny
+mssg_sim (the paper's order) and a tiny copy of the main job's mssg_paint_sim (late fusion, attribute grounding
+on painted points).
 """
 import json
 import os
@@ -42,34 +44,23 @@ TINY_OVERRIDES = {
 }
 
 
-def tiny_config(dataroot) -> dict:
+def tiny_config(dataroot, name: str = "mssg_sim.yaml") -> dict:
     from training.config import load_config
 
-    config = load_config("mssg_sim.yaml")
+    config = load_config(name)
     for section, values in TINY_OVERRIDES.items():
         config["model"][section].update(values)
     config["data"]["dataroot"] = str(dataroot)
     return config
 
 
-@pytest.fixture(scope="module")
-def export_dataroot(tmp_path_factory) -> Path:
-    """A simulated dataroot with ~37 val keyframes (the conftest one has 10 val commands)."""
-    out = tmp_path_factory.mktemp("export_sim") / "dataroot"
-    subprocess.run([sys.executable, "-m", "training.sim", "--out", str(out), "--train", "40", "--val", "160",
-                    "--workers", "2", "-q"], check=True, cwd=REPO, timeout=900)
-    return out
-
-
-@pytest.fixture(scope="module")
-def trained(export_dataroot, tmp_path_factory):
-    """(checkpoint dir, config, model): STEPS AdamW steps on the train split, then saved."""
+def train_tiny(config: dict, dataroot: Path, folder: Path):
+    """(checkpoint dir, config, model): STEPS AdamW steps of ``config`` on the train split, then saved."""
     from training.checkpoint import build_model, save_model
     from training.data.builder import build_dataset
 
     torch.set_num_threads(2)
-    config = tiny_config(export_dataroot)
-    dataset = build_dataset(config, "train", dataroot=export_dataroot)
+    dataset = build_dataset(config, "train", dataroot=dataroot)
     samples = [dataset[i] for i in range(len(dataset))]
     torch.manual_seed(0)
     model = build_model(config)
@@ -91,37 +82,73 @@ def trained(export_dataroot, tmp_path_factory):
         loss.backward()
         optimizer.step()
     model.eval()
-    folder = tmp_path_factory.mktemp("trained") / "model"
     save_model(model, config, folder)
     return folder, config, model
 
 
-@pytest.fixture(scope="module")
-def exported(trained):
+def export_both(folder: Path) -> dict:
     """{format: folder}: the ONNX export through the node's cache, and its OpenVINO IR conversion."""
-    folder, _, _ = trained
     onnx_folder = cached_export(folder, "onnx")
-    assert onnx_folder == cache_folder(folder, "onnx") and onnx_folder.parent.name == "model.export-onnx"
     return {"onnx": onnx_folder, "openvino": convert_to_openvino(onnx_folder, folder.parent / "model.openvino")}
 
 
-@pytest.fixture(scope="module")
-def backends(trained, exported):
+def backends_of(trained, exported: dict) -> dict:
     _, config, model = trained
     return {"torch": TorchBackend(model, config), "onnxruntime": OnnxRuntimeBackend(exported["onnx"], threads=2),
             "openvino": OpenVINOBackend(exported["openvino"], threads=2)}
 
 
-@pytest.fixture(scope="module")
-def val_batches(export_dataroot, trained, backends):
-    """[(keyframe token, grouped batch of all its commands, torch's grounding)] of every val keyframe."""
+def keyframe_batches(dataroot: Path, config: dict, reference) -> list:
+    """[(keyframe token, grouped batch of all its commands, ``reference``'s grounding)] of every val keyframe."""
     from training.data.builder import build_dataset
     from training.data.grouped import keyframe_groups, load_group
 
-    dataset = build_dataset(trained[1], "val", dataroot=export_dataroot)
+    dataset = build_dataset(config, "val", dataroot=dataroot)
     batches = [(g[0].sample_token, collate_grouped([g])) for g in (load_group(dataset, k)
                                                                   for k in keyframe_groups(dataset))]
-    return [(token, batch, ground(backends["torch"], batch)) for token, batch in batches]
+    return [(token, batch, ground(reference, batch)) for token, batch in batches]
+
+
+@pytest.fixture(scope="module")
+def export_dataroot(tmp_path_factory) -> Path:
+    """A simulated dataroot with ~37 val keyframes (the conftest one has 10 val commands)."""
+    out = tmp_path_factory.mktemp("export_sim") / "dataroot"
+    subprocess.run([sys.executable, "-m", "training.sim", "--out", str(out), "--train", "40", "--val", "160",
+                    "--workers", "2", "-q"], check=True, cwd=REPO, timeout=900)
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(export_dataroot, tmp_path_factory):
+    """(checkpoint dir, config, model) of the tiny mssg_sim (the paper's order, word attention)."""
+    return train_tiny(tiny_config(export_dataroot), export_dataroot, tmp_path_factory.mktemp("trained") / "model")
+
+
+@pytest.fixture(scope="module")
+def exported(trained):
+    folders = export_both(trained[0])
+    assert folders["onnx"] == cache_folder(trained[0], "onnx") and folders["onnx"].parent.name == "model.export-onnx"
+    return folders
+
+
+@pytest.fixture(scope="module")
+def backends(trained, exported):
+    return backends_of(trained, exported)
+
+
+@pytest.fixture(scope="module")
+def val_batches(export_dataroot, trained, backends):
+    return keyframe_batches(export_dataroot, trained[1], backends["torch"])
+
+
+@pytest.fixture(scope="module")
+def painted_backends(export_dataroot, tmp_path_factory):
+    """The main job's model (mssg_paint_sim: late fusion, word attention, attribute grounding on painted points),
+    tiny, trained and exported."""
+    config = tiny_config(export_dataroot, "mssg_paint_sim.yaml")
+    config["model"]["attributes"]["painted_channels"] = 8
+    trained = train_tiny(config, export_dataroot, tmp_path_factory.mktemp("painted") / "model")
+    return backends_of(trained, export_both(trained[0]))
 
 
 def assert_same(reference: dict, out: dict, where: str) -> None:
@@ -165,6 +192,40 @@ def test_the_trained_heatmaps_are_not_flat(backends, val_batches):
         maps = torch_backend.head_maps(batch, torch_backend.encode_text(batch["commands"]))
         top2 = maps["heatmap"].flatten(1).topk(2, dim=1).values
         assert (top2[:, 0] - top2[:, 1]).min() > 1e-3, "heatmap argmax nearly tied: train the fixture longer"
+
+
+@pytest.mark.parametrize("name", ["onnxruntime", "openvino"])
+def test_the_main_jobs_painted_model_equals_torch_on_the_real_sweep_and_val_keyframes(name, painted_backends,
+                                                                                       export_dataroot,
+                                                                                       nuscenes_samples_dir):
+    """Attribute grounding on painted points is in the frame graph: the real sweep painted from its real JPEG
+    (points behind the camera and outside the head's grid included), and every simulated val keyframe."""
+    from models.inputs import paint_points
+    from training.data.nuscenes import read_image
+
+    info = json.loads(next(nuscenes_samples_dir.glob("*_info.json")).read_text())["data_list"][0]
+    cam = info["images"]["CAM_FRONT"]
+    points = np.fromfile(nuscenes_samples_dir / SWEEP, dtype=np.float32).reshape(-1, 5)
+    painted = paint_points(points, read_image(nuscenes_samples_dir / cam["img_path"], "real"),
+                           np.array(cam["lidar2cam"]), np.array(cam["cam2img"]), (1600, 900))
+    commands = ["the white car in front of us", "park behind the black truck on the right", "the red car"]
+    batch = collate([GroundingSample(command_token=f"c{i}", command=c, points=painted)
+                     for i, c in enumerate(commands)])
+    torch_backend, backend = painted_backends["torch"], painted_backends[name]
+    assert_same(ground(torch_backend, batch), ground(backend, batch), f"{name}, painted real sweep")
+    black = painted.copy()
+    black[:, 5:] = 0.0
+    blind = collate([GroundingSample(command_token=f"c{i}", command=c, points=black) for i, c in enumerate(commands)])
+    text = backend.encode_text(commands)
+    change = (backend.head_maps(batch, text)["heatmap"] - backend.head_maps(blind, text)["heatmap"]).abs().max()
+    assert change > 1e-3, "the painted colours do not reach the exported heatmap"
+    keyframes = keyframe_batches(export_dataroot, torch_backend.config, torch_backend)
+    assert len(keyframes) >= 30
+    for token, batch, reference in keyframes:
+        assert_same(reference, ground(backend, batch), f"{name}, painted keyframe {token}")
+    maps = torch_backend.head_maps(batch, torch_backend.encode_text(batch["commands"]))
+    top2 = maps["heatmap"].flatten(1).topk(2, dim=1).values
+    assert (top2[:, 0] - top2[:, 1]).min() > 1e-3, "heatmap argmax nearly tied: train the fixture longer"
 
 
 def test_text_graph_and_tokenizer_equal_torch(backends):

@@ -411,11 +411,17 @@ def test_grounder_core_feeds_the_nearest_image_or_zeros(caplog, attributes):
 WORDS = ["red", "blue", "grey|gray"]
 
 
-def test_vocabulary_takes_the_first_attribute_word_with_synonyms_and_word_boundaries():
+def test_vocabulary_takes_the_referred_objects_attribute_word_with_synonyms_and_word_boundaries():
     vocab = AttributeVocabulary(WORDS)
     assert len(vocab) == 3
     assert vocab.labels(["Follow the RED car behind the blue van.", "the gray one", "the Grey bus",
                          "redirect to the bluebird", "park here"]).tolist() == [0, 2, 2, 3, 3]
+    relational = AttributeVocabulary(WORDS, rule="before_relation")  # an attribute after a relation is the anchor's
+    assert relational.labels(["Follow the RED car behind the blue van.", "stay behind the car next to the red van",
+                              "park behind the blue car", "the man in red near the bus", "red bus after the car",
+                              "park here"]).tolist() == [0, 3, 1, 0, 0, 3]
+    with pytest.raises(ValueError, match="label_rule"):
+        AttributeVocabulary(WORDS, rule="last")
     with pytest.raises(ValueError, match="non-empty list"):
         AttributeVocabulary("red")
     with pytest.raises(ValueError, match="empty word"):
@@ -552,6 +558,13 @@ def test_painted_colour_map_is_the_max_over_each_cells_points():
     np.testing.assert_allclose(out, expected, atol=1e-6)
     with pytest.raises(ValueError, match="data.paint_points"):
         colour_map([torch.zeros(4, 5)], (6, 8))
+    # the exported graph's inputs: the numpy twin's cells (outside the grid: the dropped cell h * w), every point
+    from models.backends import PaintedCells
+
+    features, cells = PaintedCells([5, 6, 7], (-4.0, 0.0), (1.0, 1.0), (6, 8))(clouds[0])
+    assert len(cells) == len(clouds[0]) and (cells == 48).any() and (cells < 48).any()
+    pooled = colour_map.pool_cells(torch.from_numpy(features), torch.from_numpy(cells), 1, 6, 8).detach().numpy()
+    np.testing.assert_allclose(pooled, expected[:1], atol=1e-6)
 
 
 def test_painted_points_let_attribute_grounding_pick_the_named_colour(tmp_path):

@@ -97,17 +97,19 @@ def test_budget_sets_the_schedule_from_the_measured_rate_and_max_steps_reproduce
         return 0.0
 
     monkeypatch.setattr(quickstart, "run_step", fake_step)
-    monkeypatch.setattr(quickstart, "calibrate", lambda *a, **k: 2.5)
+    monkeypatch.setattr(quickstart, "calibrate", lambda *a, **k: 10.0)
     monkeypatch.setattr("training.gallery.write_gallery", lambda *a, **k: {"best": [], "worst": []})
     assert quickstart.main(["--out", str(tmp_path / "a"), "--budget-minutes", "2"]) == 0
     plan = json.loads((tmp_path / "a" / "schedule.json").read_text())
-    assert plan["steps_per_s"] == 2.5 and plan["matmul_gflops"] > 0
-    assert quickstart.MIN_STEPS <= plan["steps"] <= int(2.5 * 120 * (1 - quickstart.EVAL_RESERVE))
+    assert plan["steps_per_s"] == 10.0 and plan["matmul_gflops"] > 0
+    # 2 minutes at 10 steps/s, less what the (faked) steps before calibration took and the reserve
+    assert int(10.0 * 110) - quickstart.RESERVE_STEPS <= plan["steps"] <= int(10.0 * 120) - quickstart.RESERVE_STEPS
     train = next(c for c in commands if "training.train" in c)
     assert f"train.steps={plan['steps']}" in train
     printed = capsys.readouterr().out
     assert f"--max-steps {plan['steps']}" in printed and "GFLOP/s" in printed
-    assert quickstart.budget_steps(2.0, 600.0, 100.0) == int((600 * (1 - quickstart.EVAL_RESERVE) - 100) * 2.0)
+    assert quickstart.budget_steps(2.0, 600.0, 100.0) == (600 - 100) * 2 - quickstart.RESERVE_STEPS
+    assert quickstart.budget_steps(4.0, 600.0, 100.0) == (600 - 100) * 4 - quickstart.RESERVE_STEPS  # a faster machine
     assert quickstart.budget_steps(2.0, 60.0, 100.0) == quickstart.MIN_STEPS
     simulate = next(c for c in commands if "training.sim" in c)
     assert simulate[simulate.index("--train") + 1] == str(quickstart.DEFAULT_TRAIN_COMMANDS)

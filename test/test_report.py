@@ -115,6 +115,13 @@ def test_seeds_group_into_one_row_with_mean_and_std():
     assert seed_free_key(RUNS["mssg_s0"][0]) == seed_free_key(RUNS["mssg_s1"][0])
     other = {**RUNS["gru_s0"][0], "provenance": {"init_from": "elsewhere/model"}}
     assert seed_free_key(other) == seed_free_key(RUNS["gru_s0"][0]), "the --init-from path is not the config"
+    here, copy = ({**RUNS["mssg_s0"][0], "data": {"dataroot": root}} for root in ("runs/quickstart/sim", "data/copy"))
+    assert seed_free_key(here) != seed_free_key(copy), "without the data's hash, another path is other data"
+    for config, digest in ((here, "ab" * 32), (copy, "ab" * 32)):
+        config.setdefault("provenance", {})["train_commands_sha256"] = digest
+    assert seed_free_key(here) == seed_free_key(copy), "the same train commands at another path are the same data"
+    copy["provenance"]["train_commands_sha256"] = "cd" * 32
+    assert seed_free_key(here) != seed_free_key(copy)
     with pytest.raises(ValueError, match="same train.seed"):
         group_runs([runs[0], read_run(FIXTURES / "mssg_s0", ["val.json"])])
 

@@ -39,7 +39,10 @@ DEFAULT_TRAIN_COMMANDS = 16000
 # keyframe, whatever its number of commands)
 DEFAULT_COMMANDS_PER_KEYFRAME = (6, 12)
 CALIBRATION_STEPS = (10, 30)     # steps/s measured between these two logged steps of a throwaway run
-EVAL_RESERVE = 0.12              # share of the budget kept for evaluation (plain + shuffled), gallery and table
+# kept for what follows the training steps (the trainer's start-up and save, evaluation plain + shuffled, gallery,
+# table), in training steps of this machine, so that it scales with the machine as they do: 61 s at 5.8 steps/s
+# (355 steps) in a clean-clone quick start, + 25 %
+RESERVE_STEPS = 450
 MIN_STEPS = 50
 LANGUAGE_BAR = 0.25              # shuffled commands may keep at most this share of BEV AP@A
 
@@ -66,9 +69,8 @@ def calibrate(py: str, config: str, overrides: list[str], dataroot: Path, folder
 
 
 def budget_steps(steps_per_s: float, budget_s: float, spent_s: float) -> int:
-    """Training steps that fit the budget: what is left after ``spent_s`` minus the evaluation reserve."""
-    left = budget_s * (1.0 - EVAL_RESERVE) - spent_s
-    return max(MIN_STEPS, int(left * steps_per_s))
+    """Training steps that fit the budget: what is left after ``spent_s``, less RESERVE_STEPS for what follows."""
+    return max(MIN_STEPS, int((budget_s - spent_s) * steps_per_s) - RESERVE_STEPS)
 
 
 def run_step(name: str, cmd: list[str], done: Path | None = None) -> float:

@@ -105,12 +105,18 @@ def read_run(run: Path, eval_names) -> dict:
 
 
 def seed_free_key(config: dict) -> str:
-    """What a run is apart from its training seed: the config without train.seed and the --init-from path."""
+    """What a run is apart from its training seed: the config without train.seed, the --init-from path and where the
+    text encoder's weights were read (a venv's path); with ``provenance.train_commands_sha256`` (training.train
+    writes it) the data by that content, not by its path."""
     c = copy.deepcopy(config)
     c.get("train", {}).pop("seed", None)
     provenance = c.get("provenance", {})
+    provenance.pop("text_encoder_source", None)
     if "init_from" in provenance:
         provenance["init_from"] = True
+    if "train_commands_sha256" in provenance:
+        for key in ("dataroot", "train_commands"):
+            c.get("data", {}).pop(key, None)
     return json.dumps(c, sort_keys=True)
 
 
@@ -365,7 +371,7 @@ def _commands(dataroot: Path, commands: Path | None, split: str):
 
 def colour_groups(dataroot: Path, commands: Path | None = None, split: str = "val") -> dict[str, str]:
     """{command_token: "target" | "other object"} for the `color` commands: does the command's first colour word
-    (models.attributes' label) name the target's colour?"""
+    (models.attributes' ``label_rule`` "first") name the target's colour?"""
     from models.attributes import AttributeVocabulary
 
     colours = {k: v.get("colour") for k, v in _sim_meta(dataroot)["annotations"].items()}

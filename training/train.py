@@ -227,6 +227,19 @@ def check_selection(config: dict, dev_set) -> None:
                          "train.eval_every_epochs=0 to keep the last checkpoint)")
 
 
+def record_train_commands(config: dict) -> None:
+    """``provenance.train_commands_sha256``: the train split's command file by content, so that training.report
+    groups seeds of one recipe on the same data at different paths (a quick start's dataroot and a copy of it)."""
+    import hashlib
+
+    from training.data.builder import build_source
+
+    source = build_source(config)
+    if hasattr(source, "commands_path"):
+        digest = hashlib.sha256(source.commands_path("train").read_bytes()).hexdigest()
+        config.setdefault("provenance", {})["train_commands_sha256"] = digest
+
+
 def train(args) -> dict:
     config = load_config(args.config, args.overrides)
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
@@ -244,6 +257,7 @@ def train(args) -> dict:
 
     train_set, dev_set, val_set = build_training_splits(config, dataroot=args.dataroot, version=args.version)
     check_selection(config, dev_set)
+    record_train_commands(config)
     batch_size = int(train_cfg.get("batch_size", 4))
     epochs = int(train_cfg.get("epochs", 20))
     # train.group_by_keyframe: a step = batch_size keyframes with all their commands (training.data.grouped)

@@ -26,6 +26,8 @@ What runs where (the exported backends, ``models.backends``):
   with ``painted_cells`` (N,) int64 (its flat cell on the head's grid, ``h * w`` outside it), from numpy
   (``models.backends.PaintedCells``); N (every point of the cloud) is dynamic. Inside the graph: the colour
   map (point net, ScatterElements max to the cells, max-pool) and the attribute score added to the heatmap.
+  With ``model.rerank`` the candidate re-ranking runs last in the graph (TopK of the peaks, gather, the small
+  transformer, ScatterElements back), on the tokens too.
 - **Decoding** (torch, ``CenterGridCoder.decode_grounding``), after the graph and shared with the torch
   backend, so a heatmap prior (``logit_bonus``) applies to every backend alike.
 
@@ -64,10 +66,11 @@ HEAD_OUTPUTS = ("heatmap", "offset", "z", "size", "rot")
 
 
 def frame_word_inputs(config: dict) -> tuple:
-    """The frame graph's token inputs for ``config``: FRAME_WORD_INPUTS with word attention or attribute grounding
-    (its text head attention-pools the tokens), else none."""
+    """The frame graph's token inputs for ``config``: FRAME_WORD_INPUTS with word attention, attribute grounding (its
+    text head attention-pools the tokens) or candidate re-ranking (it attends to them), else none."""
     model = config.get("model") or {}
-    needs_words = (model.get("fusion") or {}).get("word_attention") or model.get("attributes") is not None
+    needs_words = ((model.get("fusion") or {}).get("word_attention") or model.get("attributes") is not None
+                   or model.get("rerank") is not None)
     return FRAME_WORD_INPUTS if needs_words else ()
 
 
@@ -220,6 +223,7 @@ def _graph_modules():
                 clone.attn = WindowAttentionGraph(block.attn, grid)
                 self.wsa.blocks.append(clone)
             self.attributes = model.attributes  # None, or attribute grounding on painted points (exportable())
+            self.rerank = getattr(model, "rerank", None)
             self.ny, self.nx = encoder.bev_shape
             self.register_buffer("range_min", voxelizer.range_min.clone(), persistent=False)
             self.register_buffer("voxel", voxelizer.voxel.clone(), persistent=False)
@@ -257,13 +261,16 @@ def _graph_modules():
                     bev_maps.append(colour)
             words = (text_tokens, text_mask)  # (None, None) without word attention or attribute grounding
             if getattr(self.fusion, "late", False):  # WSA on the command-free map, the text product after it
-                maps = self.head(self.fusion.modulate(self.wsa(self.fusion.project(bev_maps)), text_pooled, *words))
+                fused = self.fusion.modulate(self.wsa(self.fusion.project(bev_maps)), text_pooled, *words)
             else:
-                maps = self.head(self.wsa(self.fusion(bev_maps, text_pooled, *words)))
+                fused = self.wsa(self.fusion(bev_maps, text_pooled, *words))
+            maps = self.head(fused)
             if self.attributes is not None:  # every command reads the one cloud's colour map
                 cloud_index = torch.zeros_like(text_mask[:, 0], dtype=torch.long)
                 score = self.attributes(colour, text_tokens, text_mask, cloud_index)["attr_score"]
                 maps["heatmap"] = maps["heatmap"] + score.to(maps["heatmap"].dtype)
+            if self.rerank is not None:
+                maps["heatmap"] = self.rerank(maps["heatmap"], fused, text_tokens, text_mask)
             return tuple(maps[name] for name in HEAD_OUTPUTS)
 
     return TextGraph, FrameGraph

@@ -23,6 +23,9 @@ BEV map (or the painted points' colour map) and the command's token features als
 score ("red" against the cell's colour), added to the heatmap logit; ``loss`` then gets the commands' attribute
 labels.
 
+With a ``model.rerank`` section (``models.rerank``) the heatmap's peak cells are re-scored by a small transformer
+that compares them with each other and reads the command's tokens: the head alone is local.
+
 Grouped batches (``models.inputs.collate_grouped``: several commands per cloud, ``cloud_index``): the point and
 image BEV maps are computed once per cloud and gathered per command before the fusion, so one BEV pass serves
 every command of a keyframe; an ungrouped batch is the same with one command per cloud.
@@ -46,6 +49,7 @@ from models.heads import CenterGridCoder, build_head
 from models.image_lifting import ImageBEVBranch, build_image_branch
 from models.inputs import grounding_inputs, per_command
 from models.registry import call_with_config
+from models.rerank import CandidateReranker, build_rerank
 from models.text_encoders import TextFeatures, build_text_encoder
 from models.trunk import build_bev_trunk
 from models.wsa import build_wsa
@@ -55,7 +59,7 @@ class MSSG(nn.Module):
     def __init__(self, point_encoder: nn.Module, bev_backbone: nn.Module, text_encoder: nn.Module, fusion: nn.Module,
                  wsa: nn.Module, head: nn.Module, coder: CenterGridCoder, criterion: Optional[nn.Module] = None,
                  image_branch: Optional[ImageBEVBranch] = None, attributes: Optional[AttributeGrounding] = None,
-                 aux_detection: Optional[AuxDetection] = None):
+                 aux_detection: Optional[AuxDetection] = None, rerank: Optional[CandidateReranker] = None):
         super().__init__()
         self.point_encoder = point_encoder
         self.bev_backbone = bev_backbone
@@ -67,6 +71,7 @@ class MSSG(nn.Module):
         self.image_branch = image_branch
         self.attributes = attributes
         self.aux_detection = aux_detection
+        self.rerank = rerank
         self.criterion = criterion
 
     @property
@@ -103,14 +108,17 @@ class MSSG(nn.Module):
             aux = self.aux_detection(torch.cat(bev_maps, dim=1))
         if self.fusion.late:  # the WSA context runs once per cloud, the language multiplies in after it
             context = self.wsa(self.fusion.project(bev_maps))
-            outputs = self.head(self.fusion.modulate(context, text.pooled, text.tokens, text.mask, cloud_index))
+            fused = self.fusion.modulate(context, text.pooled, text.tokens, text.mask, cloud_index)
         else:  # the paper: fusion, then WSA on the language-conditioned map, per command
-            outputs = self.head(self.wsa(self.fusion([per_command(m, cloud_index) for m in bev_maps], text.pooled,
-                                                     text.tokens, text.mask)))
+            fused = self.wsa(self.fusion([per_command(m, cloud_index) for m in bev_maps], text.pooled, text.tokens,
+                                         text.mask))
+        outputs = self.head(fused)
         if self.attributes is not None:
             attributes = self.attributes(colour, text.tokens, text.mask, cloud_index)
             outputs["heatmap"] = outputs["heatmap"] + attributes.pop("attr_score").to(outputs["heatmap"].dtype)
             outputs.update(attributes)
+        if self.rerank is not None:
+            outputs["heatmap"] = self.rerank(outputs["heatmap"], fused, text.tokens, text.mask)
         outputs.update(aux)
         return outputs
 
@@ -169,5 +177,7 @@ def build_mssg(model_cfg: dict, tokenizer, bert: Optional[nn.Module] = None,
     if model_cfg.get("aux_detection") is not None:
         aux_detection = call_with_config(AuxDetection, "model.aux_detection", sum(bev_channels),
                                          model_cfg.get("head", {}), **model_cfg["aux_detection"])
+    rerank = build_rerank(model_cfg.get("rerank"), fusion.out_channels, text_encoder.out_channels,
+                          (coder.origin, coder.cell_size))
     return MSSG(point_encoder, bev_backbone, text_encoder, fusion, wsa, head, coder, criterion, image_branch,
-                attributes, aux_detection)
+                attributes, aux_detection, rerank)

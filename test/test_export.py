@@ -120,8 +120,11 @@ def export_dataroot(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def trained(export_dataroot, tmp_path_factory):
-    """(checkpoint dir, config, model) of the tiny mssg_sim (the paper's order, word attention)."""
-    return train_tiny(tiny_config(export_dataroot), export_dataroot, tmp_path_factory.mktemp("trained") / "model")
+    """(checkpoint dir, config, model) of the tiny mssg_sim (the paper's order, word attention) with candidate
+    re-ranking (model.rerank), so that the graph has it too."""
+    config = tiny_config(export_dataroot)
+    config["model"]["rerank"] = {"candidates": 8, "dim": 16, "heads": 2, "layers": 1}
+    return train_tiny(config, export_dataroot, tmp_path_factory.mktemp("trained") / "model")
 
 
 @pytest.fixture(scope="module")

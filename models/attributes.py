@@ -24,7 +24,8 @@ within 100 steps.
 
 Keys (``model.attributes``): ``words`` (the vocabulary; ``"grey|gray"`` lists synonyms of one attribute;
 default :data:`COLOUR_WORDS`), ``hidden`` (32: width of the image head), ``scale`` (1.0: initial value of
-the learned score scale), ``label_rule`` ("first" | "before_relation"); ``painted_columns`` (the r, g, b columns of painted points, ``data.paint_points``) reads
+the learned score scale), ``label_rule`` ("first" | "before_relation"), ``text_gradient`` (true: the text head's
+loss also trains the text encoder; false: it reads detached token features); ``painted_columns`` (the r, g, b columns of painted points, ``data.paint_points``) reads
 the colour from the points (:class:`PaintedColourBEV`, ``painted_channels`` 16 wide, max-pooled over
 ``painted_pool`` cells, 1) instead of an image branch, and ``painted_fusion`` (false) appends that map to the
 fusion's BEV maps too.
@@ -105,7 +106,7 @@ class AttributeGrounding(nn.Module):
     command logits (B, K + 1) and the heatmap score (B, 1, H, W)."""
 
     def __init__(self, image_channels: int, text_channels: int, words: Sequence[str] = COLOUR_WORDS,
-                 hidden: int = 32, scale: float = 1.0, label_rule: str = "first",
+                 hidden: int = 32, scale: float = 1.0, label_rule: str = "first", text_gradient: bool = True,
                  colour_map: "PaintedColourBEV | None" = None, fuse_colour: bool = False):
         super().__init__()
         self.vocabulary = AttributeVocabulary(words, label_rule)
@@ -115,6 +116,7 @@ class AttributeGrounding(nn.Module):
         self.token_attention = nn.Linear(text_channels, 1)
         self.text_head = nn.Linear(text_channels, k + 1)
         self.scale = nn.Parameter(torch.tensor(float(scale)))
+        self.text_gradient = bool(text_gradient)  # False: the attribute losses do not reach the text encoder
         self.colour_map = colour_map  # painted points' colour map, read in place of the image branch's
         self.fuse_colour = bool(fuse_colour) and colour_map is not None  # it also joins the fusion's BEV maps
 
@@ -128,6 +130,8 @@ class AttributeGrounding(nn.Module):
         if cloud_index is not None:
             index = cloud_index.to(cell_logits.device)
             cell_logits, log_p = cell_logits[index], log_p[index]                 # (B, K, H, W)
+        if not self.text_gradient:
+            tokens = tokens.detach()
         attention = self.token_attention(tokens).squeeze(-1).masked_fill(~mask.to(tokens.device), float("-inf"))
         pooled = torch.einsum("bt,btc->bc", torch.softmax(attention, dim=1), tokens)
         text_logits = self.text_head(pooled)

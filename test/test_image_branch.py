@@ -449,6 +449,12 @@ def test_score_is_the_log_probability_of_the_named_attribute_and_zero_without_on
     with torch.no_grad():
         torch.testing.assert_close(module(image, garbage, mask)["attr_text_logits"],
                                    module(image, tokens, mask)["attr_text_logits"])
+    # text_gradient: false keeps the attribute path's gradient out of the text encoder's tokens
+    for flag, reaches in ((True, True), (False, False)):
+        module = AttributeGrounding(5, 6, WORDS, hidden=4, text_gradient=flag)
+        tokens = torch.randn(2, 4, 6, requires_grad=True)
+        module(image, tokens, mask)["attr_text_logits"].sum().backward()
+        assert (tokens.grad is not None and tokens.grad.abs().sum() > 0) == reaches
 
 
 def attribute_config() -> dict:

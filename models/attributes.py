@@ -18,17 +18,17 @@ centre cell and the text head learns to find it. No attribute annotation is need
 on real Talk2Car. training.losses adds both cross-entropies (weight ``model.loss.attribute_weight``).
 ``label_rule`` "first" takes the first attribute word anywhere: wrong when it describes the relation's anchor
 ("the car behind the white van": 214 of the 624 colour commands of a 2,000-command simulated dev split);
-"before_relation" labels such a command "none" (its colour word follows a relation word): 394 right, 8 lost to
-"none", none wrong on that split. Telling the text head only "that word or none" collapsed it onto "none"
-within 100 steps.
+"before_relation" labels such a command "none" (its colour word follows a relation word): on that split 394 of
+the 410 right labels kept, 16 lost to "none", none wrong. Telling the text head only "that word or none"
+collapsed it onto "none" within 100 steps.
 
 Keys (``model.attributes``): ``words`` (the vocabulary; ``"grey|gray"`` lists synonyms of one attribute;
 default :data:`COLOUR_WORDS`), ``hidden`` (32: width of the image head), ``scale`` (1.0: initial value of
 the learned score scale), ``label_rule`` ("first" | "before_relation"), ``text_gradient`` (true: the text head's
-loss also trains the text encoder; false: it reads detached token features); ``painted_columns`` (the r, g, b columns of painted points, ``data.paint_points``) reads
-the colour from the points (:class:`PaintedColourBEV`, ``painted_channels`` 16 wide, max-pooled over
-``painted_pool`` cells, 1) instead of an image branch, and ``painted_fusion`` (false) appends that map to the
-fusion's BEV maps too.
+loss also trains the text encoder; false: it reads detached token features); ``painted_columns`` (the r, g, b
+columns of painted points, ``data.paint_points``) reads the colour from the points (:class:`PaintedColourBEV`,
+``painted_channels`` 16 wide, max-pooled over ``painted_pool`` cells, 1) instead of an image branch, and
+``painted_fusion`` (false) appends that map to the fusion's BEV maps too.
 """
 from __future__ import annotations
 

@@ -75,10 +75,6 @@ class AttributeVocabulary:
     def __len__(self) -> int:
         return len(self.words)
 
-    def first(self, command: str) -> int:
-        match = self._pattern.search(command.lower())
-        return len(self.words) if match is None else self._index[match.group(1)]
-
     def label(self, command: str) -> int:
         """The attribute the command names for its referred object under ``rule``; ``len(self)``: none."""
         text = command.lower()

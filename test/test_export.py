@@ -154,6 +154,11 @@ def painted_backends(export_dataroot, tmp_path_factory):
     return backends_of(trained, export_both(trained[0]))
 
 
+@pytest.fixture(scope="module")
+def painted_val_batches(export_dataroot, painted_backends):
+    return keyframe_batches(export_dataroot, painted_backends["torch"].config, painted_backends["torch"])
+
+
 def assert_same(reference: dict, out: dict, where: str) -> None:
     ref_boxes, boxes = reference["boxes"].numpy().astype(np.float64), out["boxes"].numpy().astype(np.float64)
     np.testing.assert_array_equal(out["index"].numpy(), reference["index"].numpy(), err_msg=f"{where}: argmax cell")
@@ -199,7 +204,7 @@ def test_the_trained_heatmaps_are_not_flat(backends, val_batches):
 
 @pytest.mark.parametrize("name", ["onnxruntime", "openvino"])
 def test_the_main_jobs_painted_model_equals_torch_on_the_real_sweep_and_val_keyframes(name, painted_backends,
-                                                                                       export_dataroot,
+                                                                                       painted_val_batches,
                                                                                        nuscenes_samples_dir):
     """Attribute grounding on painted points is in the frame graph: the real sweep painted from its real JPEG
     (points behind the camera and outside the head's grid included), and every simulated val keyframe."""
@@ -222,9 +227,8 @@ def test_the_main_jobs_painted_model_equals_torch_on_the_real_sweep_and_val_keyf
     text = backend.encode_text(commands)
     change = (backend.head_maps(batch, text)["heatmap"] - backend.head_maps(blind, text)["heatmap"]).abs().max()
     assert change > 1e-3, "the painted colours do not reach the exported heatmap"
-    keyframes = keyframe_batches(export_dataroot, torch_backend.config, torch_backend)
-    assert len(keyframes) >= 30
-    for token, batch, reference in keyframes:
+    assert len(painted_val_batches) >= 30
+    for token, batch, reference in painted_val_batches:
         assert_same(reference, ground(backend, batch), f"{name}, painted keyframe {token}")
     maps = torch_backend.head_maps(batch, torch_backend.encode_text(batch["commands"]))
     top2 = maps["heatmap"].flatten(1).topk(2, dim=1).values

@@ -375,12 +375,12 @@ def colour_groups(dataroot: Path, commands: Path | None = None, split: str = "va
     from models.attributes import AttributeVocabulary
 
     colours = {k: v.get("colour") for k, v in _sim_meta(dataroot)["annotations"].items()}
-    vocab = AttributeVocabulary()
+    vocab = AttributeVocabulary(rule="first")
     out = {}
     for c in _commands(dataroot, commands, split):
         if "color" not in c.tags:
             continue
-        k = vocab.first(c.command)
+        k = vocab.label(c.command)
         names = [] if k == len(vocab) else vocab.words[k].split("|")
         out[c.command_token] = "target" if colours.get(c.box_token) in names else "other object"
     return out

@@ -52,6 +52,7 @@ setup(
             "matplotlib>=3.5",
             "pillow>=9.0",
             "tqdm>=4.60",
+            "numba>=0.59",
         ],
         "ros": [
             "ros-jazzy-rclpy",

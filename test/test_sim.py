@@ -238,6 +238,68 @@ def test_sweep_statistics_like_the_real_sensor(nusc, sim_dataroot):
         assert 3 <= np.median(p[ground, 3]) <= 30  # asphalt is dark to the LiDAR
 
 
+def _inside(kind: int, local: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Point-in-primitive in the primitive's frame: the oracle of the compiled ray casting."""
+    from training.sim.raycast import BOX, CYLINDER
+
+    if kind == BOX:
+        return (np.abs(local) <= half).all(-1)
+    if kind == CYLINDER:
+        return (local[..., 0] ** 2 + local[..., 1] ** 2 <= half[0] ** 2) & (np.abs(local[..., 2]) <= half[2])
+    return ((local / half) ** 2).sum(-1) <= 1.0
+
+
+def test_ray_casting_agrees_with_marching_along_each_ray():
+    """cast() and surface() against an independent oracle: step 2 mm along each ray and take the first sample
+    inside any primitive (boxes, cylinders, ellipsoids turned about z, some moving, rays fired at different
+    times), or the ground plane; the hit distance, the primitive, and a normal facing the ray."""
+    from training.sim.raycast import BOX, CYLINDER, ELLIPSOID, Primitives, cast, surface
+
+    rng = np.random.default_rng(3)
+    n_prims, n_rays, step = 12, 400, 0.002
+    kind = rng.choice([BOX, CYLINDER, ELLIPSOID], n_prims)
+    half = rng.uniform(0.3, 2.0, (n_prims, 3))
+    half[kind == CYLINDER, 1] = half[kind == CYLINDER, 0]
+    centre = np.column_stack([rng.uniform(-12, 12, (n_prims, 2)), rng.uniform(0.5, 2.5, n_prims)])
+    velocity = np.where(rng.random((n_prims, 1)) < 0.5, rng.uniform(-8, 8, (n_prims, 3)) * [1, 1, 0], 0.0)
+    prims = Primitives(kind, centre, rng.uniform(-np.pi, np.pi, n_prims), half, velocity,
+                       np.zeros((n_prims, 6), int), np.zeros((n_prims, 6, 3)), np.arange(n_prims), t_ref=0.0)
+    origins = np.column_stack([rng.uniform(-3, 3, (n_rays, 2)), rng.uniform(5.0, 7.0, n_rays)])  # above every primitive
+    aim = np.column_stack([rng.uniform(-12, 12, (n_rays, 2)), rng.uniform(-1.0, 3.0, n_rays)])
+    dirs = (aim - origins) / np.linalg.norm(aim - origins, axis=1, keepdims=True)
+    times = rng.uniform(-0.05, 0.05, n_rays)
+    every = [np.arange(n_rays)] * n_prims
+    hits, silhouettes = cast(prims, origins, dirs, every, times=times, max_range=30.0, want_silhouettes=True)
+
+    ts = np.arange(1, int(30.0 / step) + 1) * step                          # (S,)
+    first = np.full((n_prims, n_rays), np.inf)
+    for i in range(n_prims):  # the oracle may loop: it marches every ray at once
+        c, s = np.cos(prims.yaw[i]), np.sin(prims.yaw[i])
+        at = origins[:, None] + ts[None, :, None] * dirs[:, None] - centre[i] - (times[:, None] * velocity[i])[:, None]
+        local = np.stack([at[..., 0] * c + at[..., 1] * s, -at[..., 0] * s + at[..., 1] * c, at[..., 2]], -1)
+        inside = _inside(int(kind[i]), local, half[i])
+        first[i] = np.where(inside.any(1), ts[inside.argmax(1)], np.inf)
+        assert set(np.nonzero(inside.any(1))[0]) == set(silhouettes.get(i, [])), f"silhouette of primitive {i}"
+    ground = np.where(dirs[:, 2] < 0, -origins[:, 2] / np.minimum(dirs[:, 2], -1e-12), np.inf)
+    best = first.min(0)
+    expected_t = np.minimum(best, ground)
+    expected_t[expected_t > 30.0] = np.inf
+    finite = np.isfinite(expected_t)
+    assert finite.sum() > 200 and (np.isfinite(best) & (best < ground)).sum() > 100   # both kinds of hits occur
+    assert np.array_equal(np.isfinite(hits.t), finite)
+    assert np.allclose(hits.t[finite], expected_t[finite], atol=2 * step)
+    on_prim = finite & (best < ground - 4 * step)
+    assert np.array_equal(hits.prim[on_prim], first.argmin(0)[on_prim])
+    rays, face, normal, local = surface(prims, hits, origins, dirs, times)
+    assert set(rays) == set(np.nonzero(hits.prim >= 0)[0])
+    assert np.allclose(np.linalg.norm(normal, axis=1), 1.0)
+    assert ((normal * dirs[rays]).sum(1) < 1e-9).all()                        # it faces the ray
+    for i in range(n_prims):  # the hit point lies on the primitive's surface
+        mine = hits.prim[rays] == i
+        assert _inside(int(kind[i]), local[mine] * (1 - 1e-6), half[i]).all()
+        assert not _inside(int(kind[i]), local[mine] * (1 + 1e-3) + 1e-4, half[i]).all() or not mine.any()
+
+
 def test_rendered_objects_lie_inside_their_projected_boxes():
     """Camera rays and the pinhole model agree: an object's pixels fall in its projected 3D box."""
     from training.sim.calibration import camera_offset_s, sample_calibration

@@ -177,7 +177,9 @@ def simulate_scene(job: SceneJob, dataroot: Path) -> SceneResult:
         (dataroot / lidar_file).parent.mkdir(parents=True, exist_ok=True)
         (dataroot / cam_file).parent.mkdir(parents=True, exist_ok=True)
         sweep.points.tofile(dataroot / lidar_file)
-        ok, jpg = cv2.imencode(".jpg", image.image[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        # cv2 wants BGR; a contiguous copy, since encoding the reversed-channel view cost 3x the encode itself
+        bgr = cv2.cvtColor(image.image, cv2.COLOR_RGB2BGR)
+        ok, jpg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
         if not ok:
             raise RuntimeError(f"could not encode {cam_file}")
         (dataroot / cam_file).write_bytes(jpg.tobytes())

@@ -6,14 +6,17 @@ with a constant velocity, so a ray fired at time ``t`` sees it at ``centre + vel
 (the LiDAR fires over 50 ms while objects and the ego move).
 
 Cost is kept proportional to what each primitive covers: the caller passes, per primitive, the
-indices of the rays that can possibly hit it (a window of LiDAR columns or image pixels), and the
-loop runs over primitives only, never over rays.
+indices of the rays that can possibly hit it (a window of LiDAR columns or image pixels), and a
+compiled loop (numba) tests each primitive against those rays only.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
+from numba import njit
 
 BOX, CYLINDER, ELLIPSOID = 0, 1, 2
 EPS = 1e-6
@@ -68,96 +71,197 @@ class Primitives:
                           np.zeros((0, 6), int), np.zeros((0, 6, 3)), np.zeros(0, int))
 
 
-def _rotation(yaw: float) -> np.ndarray:
-    """Right-multiplying row vectors by this turns world axes into the primitive's (rotation by -yaw)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+# The per-ray work runs compiled (numba): a scene's casts visit ~200 primitives with a few hundred to a few
+# thousand candidate rays each, where numpy paid ~10 array passes and their Python overhead per primitive.
+# ``cache=True`` keeps the machine code in __pycache__, so later processes (the simulator's workers) load it.
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _fmin(a, b):
+    """numpy.fmin: the other value when one is NaN (a slab test's 0 * inf)."""
+    if a != a:
+        return b
+    if b != b:
+        return a
+    return a if a < b else b
 
 
-def _to_local(prims: Primitives, i: int, o: np.ndarray, d: np.ndarray, times):
-    """Ray origins / directions into primitive i's frame (moving primitives shift the origins)."""
-    v = prims.velocity[i]
-    rel = np.atleast_2d(o - prims.centre[i])
-    if times is not None and (v[0] or v[1] or v[2]):
-        rel = rel - np.outer(times - prims.t_ref, v)
-    rot = _rotation(prims.yaw[i])
-    return rel @ rot, d @ rot
+@njit(cache=True, error_model="numpy", inline="always")
+def _fmax(a, b):
+    if a != a:
+        return b
+    if b != b:
+        return a
+    return a if a > b else b
 
 
-def box_distance(lo: np.ndarray, ld: np.ndarray, h: np.ndarray) -> np.ndarray:
+@njit(cache=True, error_model="numpy", inline="always")
+def _slab(o, d, h):
+    """The entry and exit distances of one axis' slab [-h, h] (numpy's 1/0 = signed inf, fmin/fmax skip NaN)."""
+    inv = 1.0 / d if d != 0.0 else (-np.inf if math.copysign(1.0, d) < 0 else np.inf)
+    t1 = (-h - o) * inv
+    t2 = (h - o) * inv
+    return _fmin(t1, t2), _fmax(t1, t2)
+
+
+@njit(cache=True, error_model="numpy")
+def _box_t(ox, oy, oz, dx, dy, dz, hx, hy, hz):
     """Slab test: distance to an axis-aligned box of half extents h centred at the origin (inf = miss)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / ld
-        t1 = (-h - lo) * inv
-        t2 = (h - lo) * inv
-    tmin = np.fmax.reduce(np.fmin(t1, t2), axis=1)
-    tmax = np.fmin.reduce(np.fmax(t1, t2), axis=1)
-    hit = (tmax >= tmin) & (tmin > EPS)
-    return np.where(hit, tmin, np.inf)
+    lo_x, hi_x = _slab(ox, dx, hx)
+    lo_y, hi_y = _slab(oy, dy, hy)
+    lo_z, hi_z = _slab(oz, dz, hz)
+    tmin = _fmax(_fmax(lo_x, lo_y), lo_z)
+    tmax = _fmin(_fmin(hi_x, hi_y), hi_z)
+    if tmax >= tmin and tmin > EPS:
+        return tmin
+    return np.inf
 
 
-def _cylinder_t(lo: np.ndarray, ld: np.ndarray, h: np.ndarray) -> np.ndarray:
-    r, hz = h[0], h[2]
-    a = ld[:, 0] ** 2 + ld[:, 1] ** 2
-    b = 2.0 * (lo[:, 0] * ld[:, 0] + lo[:, 1] * ld[:, 1])
-    c = lo[:, 0] ** 2 + lo[:, 1] ** 2 - r * r
+@njit(cache=True, error_model="numpy")
+def _cylinder_t(ox, oy, oz, dx, dy, dz, r, hz):
+    """Vertical cylinder of radius r and half height hz: side, then the two caps."""
+    a = dx * dx + dy * dy
+    b = 2.0 * (ox * dx + oy * dy)
+    c = ox * ox + oy * oy - r * r
     disc = b * b - 4 * a * c
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t_side = (-b - np.sqrt(np.maximum(disc, 0.0))) / (2 * a)
-    z = lo[:, 2] + t_side * ld[:, 2]
-    side_ok = (disc >= 0) & (a > EPS) & (t_side > EPS) & (np.abs(z) <= hz)
-    t = np.where(side_ok, t_side, np.inf)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    t = np.inf
+    if disc >= 0 and a > EPS:
+        t_side = (-b - math.sqrt(disc)) / (2 * a)
+        if t_side > EPS and abs(oz + t_side * dz) <= hz:
+            t = t_side
+    if dz != 0.0:
         for zc in (hz, -hz):
-            tc = (zc - lo[:, 2]) / ld[:, 2]
-            px = lo[:, 0] + tc * ld[:, 0]
-            py = lo[:, 1] + tc * ld[:, 1]
-            cap_ok = (tc > EPS) & (px * px + py * py <= r * r)
-            t = np.where(cap_ok & (tc < t), tc, t)
+            tc = (zc - oz) / dz
+            px = ox + tc * dx
+            py = oy + tc * dy
+            if tc > EPS and px * px + py * py <= r * r and tc < t:
+                t = tc
     return t
 
 
-def _ellipsoid_t(lo: np.ndarray, ld: np.ndarray, h: np.ndarray) -> np.ndarray:
-    so, sd = lo / h, ld / h
-    a = (sd * sd).sum(1)
-    b = 2.0 * (so * sd).sum(1)
-    c = (so * so).sum(1) - 1.0
+@njit(cache=True, error_model="numpy")
+def _ellipsoid_t(ox, oy, oz, dx, dy, dz, hx, hy, hz):
+    sox, soy, soz = ox / hx, oy / hy, oz / hz
+    sdx, sdy, sdz = dx / hx, dy / hy, dz / hz
+    a = sdx * sdx + sdy * sdy + sdz * sdz
+    b = 2.0 * (sox * sdx + soy * sdy + soz * sdz)
+    c = sox * sox + soy * soy + soz * soz - 1.0
     disc = b * b - 4 * a * c
-    t = (-b - np.sqrt(np.maximum(disc, 0.0))) / (2 * a)
-    return np.where((disc >= 0) & (t > EPS), t, np.inf)
+    if disc < 0:
+        return np.inf
+    t = (-b - math.sqrt(disc)) / (2 * a)
+    return t if t > EPS else np.inf
 
 
-_INTERSECT = {BOX: box_distance, CYLINDER: _cylinder_t, ELLIPSOID: _ellipsoid_t}
-
-
-def intersect(prims: Primitives, i: int, o: np.ndarray, d: np.ndarray, times=None) -> np.ndarray:
-    """Distance along each ray (``d`` unit) to primitive i, ``inf`` where it misses."""
-    lo, ld = _to_local(prims, i, o, d, times)
-    return _INTERSECT[int(prims.kind[i])](lo, ld, prims.half[i])
-
-
-def local_hit(prims: Primitives, i: int, o, d, t, times=None):
-    """Hit points in primitive i's frame, the hit face and the world-frame normal."""
-    lo, ld = _to_local(prims, i, o, d, times)
-    p = lo + t[:, None] * ld
-    h = prims.half[i]
-    kind = int(prims.kind[i])
+@njit(cache=True, error_model="numpy")
+def _primitive_t(kind, ox, oy, oz, dx, dy, dz, h):
     if kind == BOX:
-        q = np.abs(p) / h
-        axis = q.argmax(1)
-        sign = np.sign(p[np.arange(len(p)), axis])
-        face = axis * 2 + (sign < 0)
-        n_local = FACE_NORMALS[face]
-    elif kind == CYLINDER:
-        on_cap = np.abs(np.abs(p[:, 2]) - h[2]) < 1e-4 * max(1.0, h[2])
-        face = np.where(on_cap, np.where(p[:, 2] > 0, 4, 5), 0)
-        n_side = np.stack([p[:, 0], p[:, 1], np.zeros(len(p))], 1) / h[0]
-        n_local = np.where(on_cap[:, None], FACE_NORMALS[face], n_side)
-    else:
-        face = np.zeros(len(p), dtype=int)
-        n_local = p / (h * h)
-        n_local /= np.linalg.norm(n_local, axis=1, keepdims=True)
-    return p, face, n_local @ _rotation(prims.yaw[i]).T
+        return _box_t(ox, oy, oz, dx, dy, dz, h[0], h[1], h[2])
+    if kind == CYLINDER:
+        return _cylinder_t(ox, oy, oz, dx, dy, dz, h[0], h[2])
+    return _ellipsoid_t(ox, oy, oz, dx, dy, dz, h[0], h[1], h[2])
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _local_ray(centre, velocity, c, s, t_ref, origins, dirs, times, r):
+    """Ray r in the primitive's frame (moving primitives shift the origin by their motion since t_ref)."""
+    o = origins[0] if origins.shape[0] == 1 else origins[r]
+    rx, ry, rz = o[0] - centre[0], o[1] - centre[1], o[2] - centre[2]
+    if times.shape[0] > 0:
+        dt = times[r] - t_ref
+        rx, ry, rz = rx - dt * velocity[0], ry - dt * velocity[1], rz - dt * velocity[2]
+    d = dirs[r]
+    return (rx * c + ry * s, -rx * s + ry * c, rz,
+            d[0] * c + d[1] * s, -d[0] * s + d[1] * c, d[2])
+
+
+@njit(cache=True, error_model="numpy")
+def _cast_kernel(kind, centre, yaw, half, velocity, t_ref, order, near, full, offsets, rays, origins, dirs, times,
+                 max_range, t_best, prim_best, hit_flag):
+    """Primitives in ``order`` over their candidate rays ``rays[offsets[i]:offsets[i + 1]]``; ``t_best`` /
+    ``prim_best`` updated in place; ``hit_flag[k]`` marks the candidate entries that hit (silhouettes). A
+    primitive not ``full`` skips the rays already stopped closer than its bounding sphere (``near``)."""
+    for i in order:
+        a, b = offsets[i], offsets[i + 1]
+        if a == b:
+            continue
+        c, s = math.cos(yaw[i]), math.sin(yaw[i])
+        skip = (not full[i]) and near[i] > 0
+        for k in range(a, b):
+            r = rays[k]
+            if skip and not t_best[r] > near[i]:
+                continue
+            ox, oy, oz, dx, dy, dz = _local_ray(centre[i], velocity[i], c, s, t_ref, origins, dirs, times, r)
+            t = _primitive_t(kind[i], ox, oy, oz, dx, dy, dz, half[i])
+            if t == np.inf:
+                continue
+            hit_flag[k] = True
+            if t < t_best[r] and t <= max_range:
+                t_best[r] = t
+                prim_best[r] = i
+
+
+@njit(cache=True, error_model="numpy")
+def _surface_kernel(kind, centre, yaw, half, velocity, t_ref, prim_of, rays, t_hit, origins, dirs, times,
+                    face, normal, local):
+    """Hit point in the primitive's frame, the hit face and the world-frame normal of each ray in ``rays``."""
+    for k in range(rays.shape[0]):
+        r, i = rays[k], prim_of[k]
+        c, s = math.cos(yaw[i]), math.sin(yaw[i])
+        ox, oy, oz, dx, dy, dz = _local_ray(centre[i], velocity[i], c, s, t_ref, origins, dirs, times, r)
+        t = t_hit[k]
+        px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
+        h = half[i]
+        if kind[i] == BOX:
+            qx, qy, qz = abs(px) / h[0], abs(py) / h[1], abs(pz) / h[2]
+            axis, p = 0, px
+            if qy > qx:
+                axis, p = 1, py
+            if qz > max(qx, qy):
+                axis, p = 2, pz
+            f = axis * 2 + (1 if p < 0 else 0)
+            nx, ny, nz = FACE_NORMALS[f, 0], FACE_NORMALS[f, 1], FACE_NORMALS[f, 2]
+        elif kind[i] == CYLINDER:
+            if abs(abs(pz) - h[2]) < 1e-4 * max(1.0, h[2]):
+                f = 4 if pz > 0 else 5
+                nx, ny, nz = FACE_NORMALS[f, 0], FACE_NORMALS[f, 1], FACE_NORMALS[f, 2]
+            else:
+                f = 0
+                nx, ny, nz = px / h[0], py / h[0], 0.0
+        else:
+            f = 0
+            nx, ny, nz = px / (h[0] * h[0]), py / (h[1] * h[1]), pz / (h[2] * h[2])
+            norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+            nx, ny, nz = nx / norm, ny / norm, nz / norm
+        face[k] = f
+        local[k, 0], local[k, 1], local[k, 2] = px, py, pz
+        # back to the world frame: the rotation by +yaw
+        normal[k, 0], normal[k, 1], normal[k, 2] = nx * c - ny * s, nx * s + ny * c, nz
+
+
+@njit(cache=True, error_model="numpy")
+def _boxes_t(lo, ld, h):
+    out = np.empty(lo.shape[0])
+    for r in range(lo.shape[0]):
+        out[r] = _box_t(lo[r, 0], lo[r, 1], lo[r, 2], ld[r, 0], ld[r, 1], ld[r, 2], h[0], h[1], h[2])
+    return out
+
+
+def box_distance(lo: np.ndarray, ld: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Slab test of rays (lo, ld: (R, 3)) against an axis-aligned box of half extents h at the origin (inf = miss)."""
+    lo, ld = np.broadcast_arrays(np.asarray(lo, dtype=np.float64), np.asarray(ld, dtype=np.float64))
+    return _boxes_t(np.ascontiguousarray(lo), np.ascontiguousarray(ld), np.asarray(h, dtype=np.float64))
+
+
+def _soa(prims: Primitives):
+    return (np.ascontiguousarray(prims.kind, dtype=np.int64), np.ascontiguousarray(prims.centre, dtype=np.float64),
+            np.ascontiguousarray(prims.yaw, dtype=np.float64), np.ascontiguousarray(prims.half, dtype=np.float64),
+            np.ascontiguousarray(prims.velocity, dtype=np.float64), float(prims.t_ref))
+
+
+def _ray_arrays(origins: np.ndarray, dirs: np.ndarray, times):
+    origins = np.ascontiguousarray(np.atleast_2d(origins), dtype=np.float64)
+    times = np.zeros(0) if times is None else np.ascontiguousarray(times, dtype=np.float64)
+    return origins, np.ascontiguousarray(dirs, dtype=np.float64), times
 
 
 @dataclass
@@ -185,7 +289,6 @@ def cast(prims: Primitives, origins: np.ndarray, dirs: np.ndarray, candidates: l
     tg = np.where((dirs[:, 2] < -EPS) & (tg > EPS), tg, np.inf)
     t_best = np.where(tg <= max_range, tg, np.inf)
     prim_best = np.full(n, -1, dtype=np.int64)
-    silhouettes: dict[int, list] = {}
     # Near to far, so that rays already stopped closer than a primitive's bounding sphere skip it
     # (the ground in front of a building, a car in front of a wall). Objects are always tested in
     # full when their silhouettes are wanted.
@@ -194,29 +297,27 @@ def cast(prims: Primitives, origins: np.ndarray, dirs: np.ndarray, candidates: l
     near = np.linalg.norm(centre - ref, axis=1) - prims.radius
     if not shared:
         near -= np.ptp(origins, axis=0).max() + np.linalg.norm(prims.velocity, axis=1) * np.ptp(times) + 0.1
-    for i in np.argsort(near, kind="stable"):
-        idx = candidates[i]
-        if idx is None or len(idx) == 0:
-            continue
-        if not (want_silhouettes and prims.owner[i] >= 0) and near[i] > 0:
-            idx = idx[t_best[idx] > near[i]]
-            if len(idx) == 0:
-                continue
-        t = intersect(prims, i, origins if shared else origins[idx], dirs[idx], None if times is None else times[idx])
-        hit = np.isfinite(t)
-        if not hit.any():
-            continue
-        if want_silhouettes:
-            silhouettes.setdefault(int(prims.owner[i]), []).append(idx[hit])
-        closer = t < t_best[idx]
-        closer &= t <= max_range
-        sel = idx[closer]
-        t_best[sel] = t[closer]
-        prim_best[sel] = i
+    sizes = np.array([0 if c is None else len(c) for c in candidates], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    rays = np.concatenate([c for c in candidates if c is not None and len(c)] or [np.zeros(0, np.int64)])
+    full = np.asarray(want_silhouettes & (prims.owner >= 0), dtype=np.bool_)
+    hit_flag = np.zeros(len(rays), dtype=np.bool_)
+    o, d, tt = _ray_arrays(origins, dirs, times)
+    order = np.argsort(near, kind="stable")
+    _cast_kernel(*_soa(prims), order, near, full, offsets, rays.astype(np.int64), o, d, tt,
+                 float(max_range), t_best, prim_best, hit_flag)
     ground = np.isfinite(t_best) & (prim_best < 0)
     hits = Hits(t_best, prim_best, ground)
-    if want_silhouettes:
-        return hits, {k: np.unique(np.concatenate(v)) for k, v in silhouettes.items()}
+    if want_silhouettes:  # per owner, in the order the cast first hit one of its primitives
+        prim = np.repeat(np.arange(len(prims)), sizes)[hit_flag]
+        rank = np.empty(len(prims), dtype=np.int64)
+        rank[order] = np.arange(len(prims))
+        owner, hit_rays = prims.owner[prim], rays[hit_flag]
+        owners, which = np.unique(owner, return_inverse=True)
+        first = np.full(len(owners), len(prims), dtype=np.int64)
+        np.minimum.at(first, which, rank[prim])
+        silhouettes = {int(owners[j]): np.unique(hit_rays[which == j]) for j in np.argsort(first, kind="stable")}
+        return hits, silhouettes
     return hits
 
 
@@ -228,15 +329,9 @@ def surface(prims: Primitives, hits: Hits, origins, dirs, times=None):
     """
     hit_rays = np.nonzero(hits.prim >= 0)[0]
     order = hit_rays[np.argsort(hits.prim[hit_rays], kind="stable")]
-    sorted_prim = hits.prim[order]
-    bounds = np.searchsorted(sorted_prim, np.arange(len(prims) + 1), side="left")
     face = np.empty(len(order), dtype=np.int64)
     normal = np.empty((len(order), 3))
     local = np.empty((len(order), 3))
-    for i in np.nonzero(bounds[1:] > bounds[:-1])[0]:
-        a, b = bounds[i], bounds[i + 1]
-        idx = order[a:b]
-        o = origins if origins.ndim == 1 else origins[idx]
-        local[a:b], face[a:b], normal[a:b] = local_hit(prims, i, o, dirs[idx], hits.t[idx],
-                                                       None if times is None else times[idx])
+    o, d, tt = _ray_arrays(origins, dirs, times)
+    _surface_kernel(*_soa(prims), hits.prim[order], order, hits.t[order], o, d, tt, face, normal, local)
     return order, face, normal, local

@@ -253,7 +253,7 @@ def test_ray_casting_agrees_with_marching_along_each_ray():
     """cast() and surface() against an independent oracle: step 2 mm along each ray and take the first sample
     inside any primitive (boxes, cylinders, ellipsoids turned about z, some moving, rays fired at different
     times), or the ground plane; the hit distance, the primitive, and a normal facing the ray."""
-    from training.sim.raycast import BOX, CYLINDER, ELLIPSOID, Primitives, cast, surface
+    from training.sim.raycast import BOX, CYLINDER, ELLIPSOID, Primitives, candidate_blocks, cast, surface
 
     rng = np.random.default_rng(3)
     n_prims, n_rays, step = 12, 400, 0.002
@@ -268,7 +268,7 @@ def test_ray_casting_agrees_with_marching_along_each_ray():
     aim = np.column_stack([rng.uniform(-12, 12, (n_rays, 2)), rng.uniform(-1.0, 3.0, n_rays)])
     dirs = (aim - origins) / np.linalg.norm(aim - origins, axis=1, keepdims=True)
     times = rng.uniform(-0.05, 0.05, n_rays)
-    every = [np.arange(n_rays)] * n_prims
+    every = candidate_blocks(np.zeros(n_prims), np.full(n_prims, n_rays), np.zeros(n_prims), np.ones(n_prims), 0, 1)
     hits, silhouettes = cast(prims, origins, dirs, every, times=times, max_range=30.0, want_silhouettes=True)
 
     ts = np.arange(1, int(30.0 / step) + 1) * step                          # (S,)

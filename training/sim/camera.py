@@ -16,7 +16,7 @@ import numpy as np
 
 from training.sim import materials as M
 from training.sim.calibration import IMAGE_HEIGHT, IMAGE_WIDTH, Calibration
-from training.sim.raycast import Primitives, cast, surface
+from training.sim.raycast import Primitives, candidate_blocks, cast, surface
 from training.sim.scene import Scene
 
 RENDER_SCALE = 0.4           # rays per pixel side; the image is upscaled to full resolution
@@ -66,7 +66,7 @@ def _noise(rng: np.random.Generator, n: int) -> np.ndarray:
     return pattern[start:start + n]
 
 
-def _windows(prims: Primitives, world2cam: np.ndarray, K: np.ndarray, h: int, w: int, scale: float) -> list:
+def _windows(prims: Primitives, world2cam: np.ndarray, K: np.ndarray, h: int, w: int, scale: float) -> tuple:
     """Per primitive, the render-pixel indices inside its projected bounding box (near-plane clipped)."""
     cy, sy = np.cos(prims.yaw), np.sin(prims.yaw)
     local = _UNIT[None] * prims.half[:, None, :]                        # (P, 8, 3)
@@ -89,20 +89,14 @@ def _windows(prims: Primitives, world2cam: np.ndarray, K: np.ndarray, h: int, w:
     umax = np.where(ok, uv[..., 0], -big).max(1)
     vmin = np.where(ok, uv[..., 1], big).min(1)
     vmax = np.where(ok, uv[..., 1], -big).max(1)
-    out = []
-    for i in range(len(prims)):
-        if not ok[i].any():
-            out.append(None)
-            continue
-        c0 = max(0, int(np.floor((umin[i] + 0.5) * scale - 0.5)) - 1)
-        c1 = min(w, int(np.ceil((umax[i] + 0.5) * scale - 0.5)) + 2)
-        r0 = max(0, int(np.floor((vmin[i] + 0.5) * scale - 0.5)) - 1)
-        r1 = min(h, int(np.ceil((vmax[i] + 0.5) * scale - 0.5)) + 2)
-        if c1 <= c0 or r1 <= r0:
-            out.append(None)
-            continue
-        out.append((np.arange(r0, r1)[:, None] * w + np.arange(c0, c1)[None, :]).ravel())
-    return out
+    with np.errstate(invalid="ignore"):
+        c0 = np.maximum(0, np.floor((umin + 0.5) * scale - 0.5) - 1)
+        c1 = np.minimum(w, np.ceil((umax + 0.5) * scale - 0.5) + 2)
+        r0 = np.maximum(0, np.floor((vmin + 0.5) * scale - 0.5) - 1)
+        r1 = np.minimum(h, np.ceil((vmax + 0.5) * scale - 0.5) + 2)
+    seen = ok.any(1) & (c1 > c0) & (r1 > r0)
+    c0, c1, r0, r1 = (np.where(seen, v, 0).astype(np.int64) for v in (c0, c1, r0, r1))
+    return candidate_blocks(c0, c1 - c0, r0, r1, w, h)
 
 
 def _sky(dirs_world: np.ndarray, tint: float) -> np.ndarray:

@@ -21,7 +21,7 @@ import numpy as np
 from training.sim import materials as M
 from training.sim.calibration import (AZIMUTH_STEPS, MAX_RANGE_M, MIN_RANGE_M, N_RINGS, RING_ELEVATION_DEG,
                                       SWEEP_PERIOD_S, SWEEP_START_AZIMUTH_DEG, Calibration)
-from training.sim.raycast import Primitives, box_distance, cast, surface
+from training.sim.raycast import Primitives, box_distance, candidate_blocks, cast, surface
 from training.sim.scene import EGO_BODY, Scene
 
 RANGE_NOISE_M = 0.012
@@ -55,8 +55,9 @@ def _ray_directions(n_steps: int, az_offset: float) -> tuple[np.ndarray, np.ndar
     return d, az
 
 
-def _candidates(prims: Primitives, world2lidar: np.ndarray, az0: float, n_steps: int, pad: np.ndarray) -> list:
-    """Per primitive, the ray indices (step * 32 + ring) whose direction can reach it."""
+def _candidates(prims: Primitives, world2lidar: np.ndarray, az0: float, n_steps: int, pad: np.ndarray) -> tuple:
+    """Per primitive, the ray indices (step * 32 + ring) whose direction can reach it: the rings within its
+    elevation window and the firing steps within its azimuth window (``raycast.candidate_blocks``)."""
     c = prims.centre @ world2lidar[:3, :3].T + world2lidar[:3, 3]
     dist_xy = np.hypot(c[:, 0], c[:, 1])
     rad = prims.radius + pad
@@ -68,25 +69,17 @@ def _candidates(prims: Primitives, world2lidar: np.ndarray, az0: float, n_steps:
     el_half = np.where(dist > rad, np.arcsin(np.clip(rad / np.maximum(dist, 1e-9), 0, 1)), math.pi)
     el_half += ANGLE_MARGIN_RAD
     step = 2 * math.pi / n_steps
-    ring_el = np.radians(RING_ELEVATION_DEG)
-    out = []
-    for i in range(len(prims)):
-        if dist[i] - rad[i] > MAX_RANGE_M:
-            out.append(None)
-            continue
-        rings = np.nonzero((ring_el >= el[i] - el_half[i]) & (ring_el <= el[i] + el_half[i]))[0]
-        if len(rings) == 0:
-            out.append(None)
-            continue
-        if half[i] >= math.pi:
-            cols = np.arange(n_steps)
-        else:
-            j_c = ((az0 - az[i]) % (2 * math.pi)) / step
-            n_half = int(math.ceil(half[i] / step)) + 1
-            cols = np.arange(int(math.floor(j_c)) - n_half, int(math.ceil(j_c)) + n_half + 1) % n_steps
-            cols = np.unique(cols)
-        out.append((cols[:, None] * N_RINGS + rings[None, :]).ravel())
-    return out
+    ring_el = np.radians(RING_ELEVATION_DEG)                        # ascending
+    ring_lo = np.searchsorted(ring_el, el - el_half, side="left")
+    ring_hi = np.searchsorted(ring_el, el + el_half, side="right")
+    j_c = np.mod(az0 - az, 2 * math.pi) / step
+    n_half = np.ceil(np.minimum(half, math.pi) / step).astype(np.int64) + 1
+    col_lo = np.floor(j_c).astype(np.int64) - n_half
+    col_hi = np.ceil(j_c).astype(np.int64) + n_half + 1
+    whole = (half >= math.pi) | (col_hi - col_lo >= n_steps)        # every column
+    col_lo, col_hi = np.where(whole, 0, col_lo), np.where(whole, n_steps, col_hi)
+    out_of_range = dist - rad > MAX_RANGE_M
+    return candidate_blocks(ring_lo, np.where(out_of_range, 0, ring_hi - ring_lo), col_lo, col_hi, N_RINGS, n_steps)
 
 
 def _intensity(mat: np.ndarray, cos_inc: np.ndarray, rng_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -90,11 +90,16 @@ def sample_data_filename(logfile: str, channel: str, timestamp: int) -> str:
 
 
 def write_json(path: Path, obj) -> None:
-    """Write atomically (temp file + rename) so a crashed run never leaves half a table."""
+    """Write atomically (temp file + rename) so a crashed run never leaves half a table. A table (a list) gets
+    one record per line, each encoded by json's C encoder (an ``indent`` falls back to the pure-Python one:
+    25 s of the main job's serial write)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as f:
-        json.dump(obj, f, indent=0 if isinstance(obj, list) else None)
+        if isinstance(obj, list):
+            f.write("[\n" + ",\n".join(json.dumps(record) for record in obj) + "\n]\n")
+        else:
+            json.dump(obj, f)
     os.replace(tmp, path)
 
 
@@ -118,7 +123,7 @@ def write_map_masks(dataroot: Path, maps: list[dict], polygons: dict[str, list[n
             cv2.fillPoly(mask, [np.round(px).astype(np.int32)], 255)
         path = dataroot / rec["filename"]
         path.parent.mkdir(parents=True, exist_ok=True)
-        ok, png = cv2.imencode(".png", mask, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+        ok, png = cv2.imencode(".png", mask, [cv2.IMWRITE_PNG_COMPRESSION, 3])  # 9 took 1 s per map
         if not ok:
             raise RuntimeError(f"could not encode map mask {path}")
         path.write_bytes(png.tobytes())

@@ -273,9 +273,37 @@ class Hits:
     ground: np.ndarray   # bool: the nearest surface is the ground plane
 
 
-def cast(prims: Primitives, origins: np.ndarray, dirs: np.ndarray, candidates: list, times=None,
+@njit(cache=True, error_model="numpy")
+def _fill_blocks(offsets, starts, counts, groups, stride, n_groups, rays):
+    """Each primitive's candidate rays as blocks: ``counts[i]`` consecutive rays from ``starts[i]`` in each of
+    ``groups[i]`` groups, group g (mod ``n_groups``) starting at g * ``stride`` (image rows, LiDAR columns)."""
+    for i in range(offsets.shape[0] - 1):
+        k = offsets[i]
+        for g in range(groups[i][0], groups[i][1]):
+            base = (g % n_groups) * stride
+            for j in range(starts[i], starts[i] + counts[i]):
+                rays[k] = base + j
+                k += 1
+
+
+def candidate_blocks(starts: np.ndarray, counts: np.ndarray, group_lo: np.ndarray, group_hi: np.ndarray,
+                     stride: int, n_groups: int) -> tuple[np.ndarray, np.ndarray]:
+    """Candidates in the form :func:`cast` takes, ``(offsets (P + 1,), rays)``: primitive i may hit the rays
+    ``(g % n_groups) * stride + j`` for g in [group_lo[i], group_hi[i]) and j in [starts[i], starts[i] +
+    counts[i]) (a camera's pixel rectangle, a LiDAR's azimuth columns x rings); empty where a range is empty."""
+    groups = np.stack([group_lo, np.maximum(group_hi, group_lo)], 1).astype(np.int64)
+    counts = np.maximum(np.asarray(counts, dtype=np.int64), 0)
+    sizes = (groups[:, 1] - groups[:, 0]) * counts
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    rays = np.empty(int(offsets[-1]), dtype=np.int64)
+    _fill_blocks(offsets, np.asarray(starts, dtype=np.int64), counts, groups, int(stride), int(n_groups), rays)
+    return offsets, rays
+
+
+def cast(prims: Primitives, origins: np.ndarray, dirs: np.ndarray, candidates: tuple, times=None,
          max_range: float = np.inf, want_silhouettes: bool = False):
-    """Nearest hit of every ray. ``candidates[i]`` are the ray indices that may hit primitive i.
+    """Nearest hit of every ray. ``candidates`` = ``(offsets, rays)`` (:func:`candidate_blocks`): the ray
+    indices ``rays[offsets[i]:offsets[i + 1]]`` may hit primitive i.
 
     ``origins`` is (R, 3), or (3,) when all rays start at one point (a camera).
 
@@ -297,14 +325,13 @@ def cast(prims: Primitives, origins: np.ndarray, dirs: np.ndarray, candidates: l
     near = np.linalg.norm(centre - ref, axis=1) - prims.radius
     if not shared:
         near -= np.ptp(origins, axis=0).max() + np.linalg.norm(prims.velocity, axis=1) * np.ptp(times) + 0.1
-    sizes = np.array([0 if c is None else len(c) for c in candidates], dtype=np.int64)
-    offsets = np.concatenate([[0], np.cumsum(sizes)])
-    rays = np.concatenate([c for c in candidates if c is not None and len(c)] or [np.zeros(0, np.int64)])
+    offsets, rays = candidates
+    sizes = np.diff(offsets)
     full = np.asarray(want_silhouettes & (prims.owner >= 0), dtype=np.bool_)
     hit_flag = np.zeros(len(rays), dtype=np.bool_)
     o, d, tt = _ray_arrays(origins, dirs, times)
     order = np.argsort(near, kind="stable")
-    _cast_kernel(*_soa(prims), order, near, full, offsets, rays.astype(np.int64), o, d, tt,
+    _cast_kernel(*_soa(prims), order, near, full, offsets, rays, o, d, tt,
                  float(max_range), t_best, prim_best, hit_flag)
     ground = np.isfinite(t_best) & (prim_best < 0)
     hits = Hits(t_best, prim_best, ground)

@@ -13,6 +13,7 @@ the same class in another colour is in view). It then words it with one of many 
 """
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass, field
 from typing import Optional
@@ -121,15 +122,16 @@ class ObjectView:
     size: tuple[float, float, float]      # w, l, h
     visible_px: float
 
-    @property
+    # cached: the program search asks these ~100,000 times per keyframe of the same few objects
+    @functools.cached_property
     def super_class(self) -> Optional[str]:
         return to_super_class(self.category)
 
-    @property
+    @functools.cached_property
     def distance(self) -> float:
         return float(np.hypot(self.centre[0], self.centre[2]))
 
-    @property
+    @functools.cached_property
     def volume(self) -> float:
         return float(np.prod(self.size))
 

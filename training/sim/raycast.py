@@ -1,4 +1,4 @@
-"""Vectorised ray casting against the scene's primitives, shared by the LiDAR and the camera.
+"""Ray casting against the scene's primitives, compiled (numba), shared by the LiDAR and the camera.
 
 A scene is a flat ground plane (z = 0, global frame) plus a few hundred simple primitives:
 boxes turned about z, vertical cylinders and ellipsoids turned about z. Each primitive may move

@@ -180,11 +180,21 @@ def domain(objects: list[ObjectView]) -> list[ObjectView]:
     return [o for o in objects if o.visible_px >= MIN_DISTRACTOR_PX and o.centre[2] > 0.5]
 
 
-def resolve(program: Program, objects: list[ObjectView]) -> tuple[list[str], list[str]]:
+def resolve(program: Program, objects: list[ObjectView], cache: Optional[dict] = None) -> tuple[list[str], list[str]]:
     """(definite, possible) tokens of the objects ``program`` can mean among ``objects`` (one image).
 
-    A program identifies an object when both lists are that one object.
+    A program identifies an object when both lists are that one object. ``cache`` (a dict kept for one
+    ``objects`` list, as :func:`make_commands` does) remembers each program's answer: the search asks the same
+    programs many times per image (for every target, every anchor and every attribute dropped).
     """
+    if cache is None:
+        return _resolve(program, objects, None)
+    if program not in cache:
+        cache[program] = _resolve(program, objects, cache)
+    return cache[program]
+
+
+def _resolve(program: Program, objects: list[ObjectView], cache: Optional[dict]) -> tuple[list[str], list[str]]:
     pool = domain(objects)
     classes, fine = NOUNS[program.noun]
     cand = [o for o in pool if o.super_class in classes and (fine is None or o.category in fine)]
@@ -193,7 +203,7 @@ def resolve(program: Program, objects: list[ObjectView]) -> tuple[list[str], lis
     sure = {o.token: True for o in cand}
     anchor = None
     if program.relation is not None:
-        a_def, a_pos = resolve(program.relation[1], objects)
+        a_def, a_pos = resolve(program.relation[1], objects, cache)
         if len(a_def) != 1 or a_pos != a_def:
             return [], [o.token for o in cand]       # the anchor itself is ambiguous
         anchor = next(o for o in pool if o.token == a_def[0])
@@ -246,8 +256,8 @@ def _pick_size(kept: list[ObjectView], sure: dict, which: str, margin: float = 1
     return [], [o.token for o in order]
 
 
-def identifies(program: Program, target: ObjectView, objects: list[ObjectView]) -> bool:
-    definite, possible = resolve(program, objects)
+def identifies(program: Program, target: ObjectView, objects: list[ObjectView], cache: Optional[dict] = None) -> bool:
+    definite, possible = resolve(program, objects, cache)
     return definite == [target.token] and possible == [target.token]
 
 
@@ -295,7 +305,8 @@ def _simple_programs(target: ObjectView, rng, max_cost: int):
                         yield Program(noun, **base, size=size), combo + ("size",)
 
 
-def _relation_programs(target: ObjectView, objects: list[ObjectView], rng, max_anchor_cost: int):
+def _relation_programs(target: ObjectView, objects: list[ObjectView], rng, max_anchor_cost: int,
+                       cache: Optional[dict] = None):
     """Programs relating the target to a uniquely describable anchor next to it."""
     for anchor in domain(objects):
         if anchor.token == target.token:
@@ -303,7 +314,7 @@ def _relation_programs(target: ObjectView, objects: list[ObjectView], rng, max_a
         kinds = [kind for kind in RELATIONS if _relation(target, anchor, kind)[0]]
         if not kinds:
             continue
-        anchor_prog = find_program(anchor, objects, rng, max_cost=max_anchor_cost, allow_relation=False)
+        anchor_prog = find_program(anchor, objects, rng, max_cost=max_anchor_cost, allow_relation=False, cache=cache)
         if anchor_prog is None:
             continue
         for kind in kinds:
@@ -325,23 +336,24 @@ def _attributes(p: Program) -> list[str]:
 
 
 def find_program(target: ObjectView, objects: list[ObjectView], rng: np.random.Generator,
-                 max_cost: int = 3, allow_relation: bool = True) -> Optional[Program]:
+                 max_cost: int = 3, allow_relation: bool = True, cache: Optional[dict] = None) -> Optional[Program]:
     """An irreducible program that identifies ``target``: it does, and dropping any one of its
     attributes makes it fail. Chosen at random, shorter ones and colour / side / relation favoured.
+    ``cache``: :func:`resolve`'s, for this ``objects`` list.
     """
     found: dict[Program, tuple] = {}
     for prog, combo in _simple_programs(target, rng, max_cost):
-        if prog not in found and identifies(prog, target, objects):
+        if prog not in found and identifies(prog, target, objects, cache):
             found[prog] = combo
     if allow_relation:
         best = min((p.cost for p in found), default=None)
         # Relations only when nothing simpler than the relation itself would do.
         if best is None or best >= 1:
-            for prog, combo in _relation_programs(target, objects, rng, max_anchor_cost=1):
-                if prog.cost <= max_cost and prog not in found and identifies(prog, target, objects):
+            for prog, combo in _relation_programs(target, objects, rng, max_anchor_cost=1, cache=cache):
+                if prog.cost <= max_cost and prog not in found and identifies(prog, target, objects, cache):
                     found[prog] = combo
     irreducible = [(p, combo) for p, combo in found.items()
-                   if not any(identifies(_without(p, k), target, objects) for k in _attributes(p))]
+                   if not any(identifies(_without(p, k), target, objects, cache) for k in _attributes(p))]
     if not irreducible:
         return None
     weights = np.array([_COST_DECAY ** p.cost * np.prod([_PREFERENCE[k] for k in combo]) for p, combo in irreducible])
@@ -378,14 +390,15 @@ def make_commands(referable: list[ObjectView], objects: list[ObjectView], n: int
     order = [int(i) for i in rng.choice(len(referable), size=len(referable), replace=False, p=w / w.sum())]
     programs = {}
     out = []
+    cache: dict = {}  # resolve()'s answers for this image's objects
     for i in itertools.chain(*[order] * int(wordings)):
         if len(out) >= n:
             break
         target = referable[i]
         if i not in programs:
-            programs[i] = find_program(target, objects, rng)
+            programs[i] = find_program(target, objects, rng, cache=cache)
         elif programs[i] is not None:
-            programs[i] = find_program(target, objects, rng)  # a second command: maybe another program
+            programs[i] = find_program(target, objects, rng, cache=cache)  # a second command: maybe another program
         if programs[i] is None:
             continue
         grammar = grammars[int(rng.integers(len(grammars)))] if len(grammars) > 1 else grammars[0]

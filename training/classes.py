@@ -6,8 +6,6 @@ nuScenes detection task", so the mapping is the devkit's own.
 """
 from __future__ import annotations
 
-import functools
-
 from nuscenes.eval.detection.utils import category_to_detection_name
 
 from models.classes import class_index
@@ -29,12 +27,6 @@ def to_super_class(category_name: str) -> str | None:
     """nuScenes category (e.g. ``vehicle.bus.rigid``) -> super class, or None (e.g. ``animal``)."""
     if not isinstance(category_name, str):
         raise TypeError(f"category_name must be a str, got {type(category_name).__name__}")
-    return _super_class(category_name)
-
-
-@functools.lru_cache(maxsize=None)
-def _super_class(category_name: str) -> str | None:
-    """Memoised: the simulator's command search asks it ~6,000 times per keyframe, for a handful of names."""
     return category_to_detection_name(category_name)
 
 

@@ -91,8 +91,8 @@ def sample_data_filename(logfile: str, channel: str, timestamp: int) -> str:
 
 def write_json(path: Path, obj) -> None:
     """Write atomically (temp file + rename) so a crashed run never leaves half a table. A table (a list) gets
-    one record per line, each encoded by json's C encoder (an ``indent`` falls back to the pure-Python one:
-    25 s of the main job's serial write)."""
+    one record per line, each encoded by json's C encoder (an ``indent`` falls back to the pure-Python one,
+    6.5 s of a quarter-size main-job dataroot's serial write, profiled)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as f:

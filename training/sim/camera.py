@@ -67,7 +67,8 @@ def _noise(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def _windows(prims: Primitives, world2cam: np.ndarray, K: np.ndarray, h: int, w: int, scale: float) -> tuple:
-    """Per primitive, the render-pixel indices inside its projected bounding box (near-plane clipped)."""
+    """Per primitive, the render-pixel indices inside its projected bounding box (near-plane clipped), as
+    ``raycast.candidate_blocks``: one block of columns per row."""
     cy, sy = np.cos(prims.yaw), np.sin(prims.yaw)
     local = _UNIT[None] * prims.half[:, None, :]                        # (P, 8, 3)
     corners = np.stack([prims.centre[:, None, 0] + cy[:, None] * local[..., 0] - sy[:, None] * local[..., 1],

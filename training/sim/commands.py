@@ -122,7 +122,8 @@ class ObjectView:
     size: tuple[float, float, float]      # w, l, h
     visible_px: float
 
-    # cached: the program search asks these ~100,000 times per keyframe of the same few objects
+    # cached: the program search asks these thousands of times per image (~6,500 super-class lookups per keyframe
+    # before the resolver's own cache), always of the same few objects
     @functools.cached_property
     def super_class(self) -> Optional[str]:
         return to_super_class(self.category)

@@ -15,14 +15,15 @@ import pytest
 import torch
 from nuscenes.utils.data_classes import LidarPointCloud
 from nuscenes.utils.geometry_utils import view_points
+from nuscenes.utils.data_classes import Box
 from pyquaternion import Quaternion
 
-from models.boxes import normalize_angle, points_in_boxes
+from models.boxes import from_nuscenes_box, normalize_angle, points_in_boxes
 from models.classes import SUPER_CLASSES
 from models.inputs import GroundingSample, collate, front_camera_mask, paint_points
 from training.data.augment import GlobalScaleTranslate
-from training.data.nuscenes import (PAINT_REDUCE, Talk2CarDataset, find_version, lidar_box_both_ways, load_nuscenes,
-                                    read_image, read_lidar_points)
+from training.data.nuscenes import (PAINT_REDUCE, Talk2CarDataset, boxes_to_frame, find_version, lidar_box_both_ways,
+                                    load_nuscenes, read_image, read_lidar_points)
 from training.data.talk2car import load_commands
 
 REPO = Path(__file__).resolve().parents[1]
@@ -64,6 +65,25 @@ def _devkit_in_image(nusc, points_xyz, cam_sd, lidar_sd):
     intrinsic = np.array(nusc.get("calibrated_sensor", cam_sd["calibrated_sensor_token"])["camera_intrinsic"])
     uv = view_points(pc.points[:3], intrinsic, normalize=True)
     return (depth > 0) & (uv[0] >= 0) & (uv[0] < cam_sd["width"]) & (uv[1] >= 0) & (uv[1] < cam_sd["height"])
+
+
+def _devkit_to_lidar(nusc, box, sd_chain):
+    """The devkit's own Box chain (as its get_sample_data): through each (sample_data, direction) in turn, sensor ->
+    ego -> global when forward, global -> ego -> sensor otherwise."""
+    for sd, forward in sd_chain:
+        cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        pose = nusc.get("ego_pose", sd["ego_pose_token"])
+        if forward:
+            box.rotate(Quaternion(cs["rotation"]))
+            box.translate(np.array(cs["translation"]))
+            box.rotate(Quaternion(pose["rotation"]))
+            box.translate(np.array(pose["translation"]))
+        else:
+            box.translate(-np.array(pose["translation"]))
+            box.rotate(Quaternion(pose["rotation"]).inverse)
+            box.translate(-np.array(cs["translation"]))
+            box.rotate(Quaternion(cs["rotation"]).inverse)
+    return from_nuscenes_box(box)
 
 
 # ---------------------------------------------------------------------------------------------- real data
@@ -154,6 +174,52 @@ def test_camera_chain_agrees_with_box_token_annotations(sim_dataroot, nusc):
             assert abs(normalize_angle(from_camera[6] - from_annotation[6])) <= 0.01, command.command_token
             np.testing.assert_allclose(from_camera[3:6], from_annotation[3:6], atol=1e-6)
     assert checked >= 10
+
+
+def test_boxes_to_frame_matches_the_devkit_box_for_any_rotation():
+    rng = np.random.default_rng(0)
+    n = 200
+    centers, sizes = rng.normal(0, 20, (n, 3)), rng.uniform(0.3, 12, (n, 3))
+    rotations = rng.normal(size=(n, 4)) * rng.uniform(0.5, 2.0, (n, 1))  # any axis, not unit length
+    transform = np.eye(4)
+    transform[:3, :3] = Quaternion(rng.normal(size=4)).rotation_matrix
+    transform[:3, 3] = rng.normal(0, 100, 3)
+    per_box = np.stack([transform] * n)
+    per_box[1::2, :3, 3] += 5.0
+    for transforms in (transform, per_box):
+        got = boxes_to_frame(transforms, centers, sizes, rotations)
+        for i in range(n):
+            m = transforms if transforms.ndim == 2 else transforms[i]
+            box = Box(centers[i], sizes[i], Quaternion(rotations[i]))
+            box.rotate(Quaternion(matrix=m[:3, :3]))
+            box.translate(m[:3, 3])
+            want = from_nuscenes_box(box)
+            np.testing.assert_allclose(got[i, :6], want[:6], atol=1e-9)
+            assert abs(normalize_angle(got[i, 6] - want[6])) < 1e-9
+
+
+def test_dataset_boxes_follow_the_devkit_chain(sim_dataroot, nusc):
+    commands = [c for split in ("train", "val") for c in load_commands(sim_dataroot / "talk2car" / f"{split}_commands.json")]
+    dataset = Talk2CarDataset(sim_dataroot, commands, nusc=nusc, with_all_boxes=True)
+    keyframes_checked = set()
+    for i, command in enumerate(dataset.commands):
+        cam_sd = nusc.get("sample_data", command.cam_token)
+        lidar_sd = nusc.get("sample_data", nusc.get("sample", cam_sd["sample_token"])["data"]["LIDAR_TOP"])
+        want = _devkit_to_lidar(nusc, command.camera_box(), ((cam_sd, True), (lidar_sd, False)))
+        np.testing.assert_allclose(dataset.boxes[i, :6], want[:6], atol=1e-9)
+        assert abs(normalize_angle(dataset.boxes[i, 6] - want[6])) < 1e-9
+        keyframe = dataset.keyframe(i)
+        if keyframe.lidar_token in keyframes_checked:
+            continue
+        keyframes_checked.add(keyframe.lidar_token)
+        tokens = [t for t in nusc.get("sample", keyframe.sample_token)["anns"]
+                  if nusc.get("sample_annotation", t)["num_lidar_pts"] > 0]
+        want = np.array([_devkit_to_lidar(nusc, nusc.get_box(t), ((lidar_sd, False),)) for t in tokens])
+        got = keyframe.all_boxes
+        assert len(got) == len(want) > 0
+        np.testing.assert_allclose(got[:, :6], want[:, :6], atol=1e-4)  # all_boxes are float32
+        assert np.abs(normalize_angle(got[:, 6] - want[:, 6])).max() < 1e-5
+    assert len(keyframes_checked) >= 10, len(keyframes_checked)
 
 
 def test_dataset_boxes_and_categories(val_set, val_file):

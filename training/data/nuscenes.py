@@ -2,8 +2,9 @@
 
 Talk2Car gives each referred box in the CAM_FRONT camera frame. As in the MSSG paper it is taken
 camera -> ego (camera timestamp) -> global -> ego (LiDAR timestamp) -> LIDAR_TOP of the same sample,
-with the devkit's ``Box`` and pyquaternion, so the result can be cross-checked against the
-``box_token`` sample_annotation taken global -> LiDAR (:func:`lidar_box_both_ways`).
+as one rigid transform per keyframe (the devkit's ``transform_matrix`` of each pose and calibration) applied to
+every box at once (:func:`boxes_to_frame`; the tests hold it to the devkit's ``Box`` chain), so the result can be
+cross-checked against the ``box_token`` sample_annotation taken global -> LiDAR (:func:`lidar_box_both_ways`).
 
 All calibration is resolved once in the constructor (per LiDAR keyframe, shared by the commands on
 it), so ``__getitem__`` is one ``.pcd.bin`` read (plus past sweeps), a vectorised frustum test and,
@@ -23,7 +24,6 @@ from nuscenes.utils.geometry_utils import transform_matrix
 from PIL import Image
 from pyquaternion import Quaternion
 
-from models.boxes import from_nuscenes_box
 from models.inputs import GroundingSample, front_camera_mask, paint_points
 from training.data.talk2car import Talk2CarCommand, load_commands, split_by_super_class
 
@@ -95,33 +95,46 @@ def command_sample_data(nusc: NuScenes, command: Talk2CarCommand) -> tuple[dict,
     return cam_sd, nusc.get("sample_data", sample["data"][LIDAR_CHANNEL])
 
 
-def _box_to_lidar_from_global(nusc: NuScenes, box, lidar_sd: dict):
-    pose = nusc.get("ego_pose", lidar_sd["ego_pose_token"])
-    cs = nusc.get("calibrated_sensor", lidar_sd["calibrated_sensor_token"])
-    box.translate(-np.asarray(pose["translation"]))
-    box.rotate(Quaternion(pose["rotation"]).inverse)
-    box.translate(-np.asarray(cs["translation"]))
-    box.rotate(Quaternion(cs["rotation"]).inverse)
-    return box
+def boxes_to_frame(transform: np.ndarray, centers, sizes, rotations) -> np.ndarray:
+    """Boxes (centres (N, 3), wlh (N, 3), wxyz rotations (N, 4)) through a rigid 4x4 ``transform`` (or one per box,
+    (N, 4, 4)): (N, 7) float64, the yaw as :func:`models.boxes.from_nuscenes_box`'s (the rotated x axis on the
+    xy plane). One vectorised pass: the devkit's ``Box.rotate`` chain per box was 25 s of a 16,000-command index."""
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    sizes = np.asarray(sizes, dtype=np.float64).reshape(-1, 3)
+    q = np.asarray(rotations, dtype=np.float64).reshape(-1, 4)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)  # as pyquaternion's rotation_matrix
+    w, x, y, z = q.T
+    heading = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], axis=1)
+    transform = np.asarray(transform, dtype=np.float64)
+    rotation, translation = transform[..., :3, :3], transform[..., :3, 3]
+    centers = (rotation @ centers[:, :, None])[:, :, 0] + translation
+    heading = (rotation @ heading[:, :, None])[:, :, 0]
+    return np.concatenate([centers, sizes, np.arctan2(heading[:, 1], heading[:, 0])[:, None]], axis=1)
+
+
+def lidar_from_camera(nusc: NuScenes, cam_sd: dict, lidar_sd: dict) -> np.ndarray:
+    """The paper's chain as one 4x4: camera -> ego (camera timestamp) -> global -> ego (LiDAR timestamp) -> LiDAR."""
+    return _sensor_from_global(nusc, lidar_sd) @ _global_from_sensor(nusc, cam_sd)
 
 
 def command_box_in_lidar(nusc: NuScenes, command: Talk2CarCommand,
                          sample_data: Optional[tuple[dict, dict]] = None) -> np.ndarray:
     """The command's camera-frame box in LIDAR_TOP, by the paper's chain: (7,) float64."""
     cam_sd, lidar_sd = sample_data or command_sample_data(nusc, command)
-    box = command.camera_box()
-    cs = nusc.get("calibrated_sensor", cam_sd["calibrated_sensor_token"])
-    pose = nusc.get("ego_pose", cam_sd["ego_pose_token"])
-    box.rotate(Quaternion(cs["rotation"]))      # camera -> ego at the camera timestamp
-    box.translate(np.asarray(cs["translation"]))
-    box.rotate(Quaternion(pose["rotation"]))    # -> global
-    box.translate(np.asarray(pose["translation"]))
-    return from_nuscenes_box(_box_to_lidar_from_global(nusc, box, lidar_sd))
+    return boxes_to_frame(lidar_from_camera(nusc, cam_sd, lidar_sd), command.translation, command.size,
+                          command.rotation)[0]
+
+
+def annotation_boxes_in_lidar(nusc: NuScenes, box_tokens: Sequence[str], lidar_sd: dict) -> np.ndarray:
+    """sample_annotations (global frame) in the LIDAR_TOP frame of ``lidar_sd``: (N, 7) float64."""
+    records = [nusc.get("sample_annotation", token) for token in box_tokens]
+    return boxes_to_frame(_sensor_from_global(nusc, lidar_sd), [r["translation"] for r in records],
+                          [r["size"] for r in records], [r["rotation"] for r in records])
 
 
 def annotation_box_in_lidar(nusc: NuScenes, box_token: str, lidar_sd: dict) -> np.ndarray:
-    """A sample_annotation (global frame) in the LIDAR_TOP frame of ``lidar_sd``: (7,) float64."""
-    return from_nuscenes_box(_box_to_lidar_from_global(nusc, nusc.get_box(box_token), lidar_sd))
+    """One sample_annotation in the LIDAR_TOP frame of ``lidar_sd``: (7,) float64."""
+    return annotation_boxes_in_lidar(nusc, [box_token], lidar_sd)[0]
 
 
 def lidar_box_both_ways(nusc: NuScenes, command: Talk2CarCommand) -> tuple[np.ndarray, Optional[np.ndarray]]:
@@ -244,16 +257,20 @@ class Talk2CarDataset(torch.utils.data.Dataset):
         self.seed = seed
         self.epoch = 0
 
-        keyframes: dict[str, _Keyframe] = {}
+        keyframes: dict[str, tuple[_Keyframe, np.ndarray]] = {}
         self._keyframes: list[_Keyframe] = []
-        boxes = []
+        transforms = []
         for command in self.commands:
             cam_sd, lidar_sd = command_sample_data(self.nusc, command)
             if lidar_sd["token"] not in keyframes:
-                keyframes[lidar_sd["token"]] = self._resolve_keyframe(cam_sd, lidar_sd)
-            self._keyframes.append(keyframes[lidar_sd["token"]])
-            boxes.append(command_box_in_lidar(self.nusc, command, (cam_sd, lidar_sd)))
-        self.boxes = np.array(boxes, dtype=np.float64).reshape(-1, 7)  # LiDAR frame, full precision
+                keyframes[lidar_sd["token"]] = (self._resolve_keyframe(cam_sd, lidar_sd),
+                                                lidar_from_camera(self.nusc, cam_sd, lidar_sd))
+            keyframe, transform = keyframes[lidar_sd["token"]]
+            self._keyframes.append(keyframe)
+            transforms.append(transform)
+        # LiDAR frame, full precision
+        self.boxes = boxes_to_frame(np.array(transforms).reshape(-1, 4, 4), [c.translation for c in self.commands],
+                                    [c.size for c in self.commands], [c.rotation for c in self.commands])
         self.categories = [c.super_class for c in self.commands]
         self._index = {c.command_token: i for i, c in enumerate(self.commands)}
 
@@ -294,15 +311,16 @@ class Talk2CarDataset(torch.utils.data.Dataset):
         from models.classes import class_index
         from training.classes import to_super_class
 
-        boxes, labels = [], []
+        tokens, labels = [], []
         for token in self.nusc.get("sample", lidar_sd["sample_token"])["anns"]:
             ann = self.nusc.get("sample_annotation", token)
             super_class = to_super_class(ann["category_name"])
             if super_class is None or ann.get("num_lidar_pts", 1) == 0:
                 continue
-            boxes.append(annotation_box_in_lidar(self.nusc, token, lidar_sd))
+            tokens.append(token)
             labels.append(class_index(super_class))
-        return np.array(boxes, dtype=np.float32).reshape(-1, 7), np.array(labels, dtype=np.int64)
+        return (annotation_boxes_in_lidar(self.nusc, tokens, lidar_sd).astype(np.float32),
+                np.array(labels, dtype=np.int64))
 
     def __len__(self) -> int:
         return len(self.commands)

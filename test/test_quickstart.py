@@ -12,6 +12,24 @@ def _result(hit_first_only: bool) -> dict:
     return evaluate_predictions(preds, anns)
 
 
+def _fake_step(result: dict, commands: list | None = None):
+    """A stand-in for quickstart.run_step: the done file appears, and the trainer's val evaluation beside it."""
+    import json
+
+    def step(name, cmd, done=None):
+        if commands is not None:
+            commands.append(cmd)
+        if done is not None and not done.exists():
+            done.parent.mkdir(parents=True, exist_ok=True)
+            done.write_text(json.dumps(result) if done.suffix == ".json" else "")
+            if "training.train" in cmd:
+                (done.parent / "val.json").write_text(json.dumps(result))
+                (done.parent / "val_predictions.json").write_text("[]")
+        return 0.0
+
+    return step
+
+
 def test_language_line_reports_the_kept_share_of_bev_ap():
     plain, shuffled = _result(False), _result(True)
     assert plain["bev_ap"]["A"] == 100.0 and shuffled["bev_ap"]["A"] == 25.0
@@ -33,13 +51,8 @@ def test_main_job_writes_only_under_out_and_leaves_docs_images_alone(tmp_path, m
 
     docs = Path(quickstart.__file__).resolve().parents[1] / "docs" / "images"
     before = {p.name: hashlib.sha1(p.read_bytes()).hexdigest() for p in docs.glob("*.png")}
-    result = _result(False)
-
-    def fake_step(name, cmd, done=None):
-        if done is not None and not done.exists():
-            done.parent.mkdir(parents=True, exist_ok=True)
-            done.write_text(json.dumps(result) if done.suffix == ".json" else "")
-        return 0.0
+    commands = []
+    fake_step = _fake_step(_result(False), commands)
 
     def fake_gallery(dataroot, ann, preds, out, per_side=6, version=None):
         for side in ("best", "worst"):
@@ -55,6 +68,8 @@ def test_main_job_writes_only_under_out_and_leaves_docs_images_alone(tmp_path, m
                                                             "cpu_s": 70.0}) + "\n")
     assert quickstart.main(["--out", str(out), "--max-steps", "100"]) == 0
     assert "training cost: 100 steps, 40 s wall, 70 s CPU, 2.50 steps/s" in (out / "table.md").read_text()
+    assert json.loads((out / "eval_plain.json").read_text()) == _result(False)  # the trainer's val evaluation
+    assert not any("training.evaluate" in c and "--shuffle-commands" not in c for c in commands)
     after = {p.name: hashlib.sha1(p.read_bytes()).hexdigest() for p in docs.glob("*.png")}
     assert after == before, "the main job must not touch docs/images"
 
@@ -88,13 +103,7 @@ def test_budget_sets_the_schedule_from_the_measured_rate_and_max_steps_reproduce
     import training.quickstart as quickstart
 
     commands = []
-
-    def fake_step(name, cmd, done=None):
-        commands.append(cmd)
-        if done is not None and not done.exists():
-            done.parent.mkdir(parents=True, exist_ok=True)
-            done.write_text(json.dumps(_result(False)) if done.suffix == ".json" else "")
-        return 0.0
+    fake_step = _fake_step(_result(False), commands)
 
     monkeypatch.setattr(quickstart, "run_step", fake_step)
     monkeypatch.setattr(quickstart, "calibrate", lambda *a, **k: 10.0)

@@ -9,7 +9,8 @@ Steps (each skipped when its output already exists, so a rerun resumes):
    every machine. A short calibration run measures this machine's steps/s, and N fills what is left of
    `--budget-minutes` after simulating and before evaluating; N is printed, and `--max-steps N` reproduces the
    run exactly (no calibration) on any machine,
-3. `python -m training.evaluate` on val, plain and with --shuffle-commands (does the language matter?),
+3. val: the trainer's own evaluation of its model (copied to OUT/eval_plain.json, OUT/val_predictions.json) and
+   `python -m training.evaluate --shuffle-commands` (does the language matter?),
 4. a gallery of BEV pictures (best and worst cases),
 5. the Table 2-style table, printed and written to OUT/table.md.
 
@@ -23,6 +24,7 @@ import argparse
 import json
 import logging
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -50,8 +52,6 @@ LANGUAGE_BAR = 0.25              # shuffled commands may keep at most this share
 def calibrate(py: str, config: str, overrides: list[str], dataroot: Path, folder: Path) -> float:
     """This machine's training steps/s for the config: a throwaway run of CALIBRATION_STEPS[1] steps, timed
     between two logged steps so that start-up and the first (slow) steps do not count."""
-    import shutil
-
     shutil.rmtree(folder, ignore_errors=True)
     first, last = CALIBRATION_STEPS
     cmd = [py, "-m", "training.train", "--config", config, "--out", str(folder), "--dataroot", str(dataroot),
@@ -207,15 +207,15 @@ def _main(argv=None) -> int:
     ann = out / "val_annotations.json"
     run_step("annotations", [py, "-m", "training.annotations", "--dataroot", str(sim), "--commands",
                              str(sim / "talk2car" / "val_commands.json"), "--out", str(ann)], done=ann)
-    evals = {}
-    for name, extra in (("plain", []), ("shuffled", ["--shuffle-commands"])):
-        target = out / f"eval_{name}.json"
-        cmd = [py, "-m", "training.evaluate", "--checkpoint", str(run / "model"), "--dataroot", str(sim),
-               "--split", "val", "--json", str(target)] + extra
-        if name == "plain":
-            cmd += ["--predictions-out", str(out / "val_predictions.json")]
-        timings[f"evaluate_{name}"] = run_step(f"evaluate ({name})", cmd, done=target)
-        evals[name] = json.loads(target.read_text())
+    # the trainer evaluated RUN/model on val once (the same evaluation as training.evaluate, same files): reused
+    for name in ("val.json", "val_predictions.json"):
+        shutil.copyfile(run / name, out / ("eval_plain.json" if name == "val.json" else name))
+    shuffled = out / "eval_shuffled.json"
+    timings["evaluate_shuffled"] = run_step(
+        "evaluate (shuffled)", [py, "-m", "training.evaluate", "--checkpoint", str(run / "model"), "--dataroot",
+                                str(sim), "--split", "val", "--json", str(shuffled), "--shuffle-commands"],
+        done=shuffled)
+    evals = {"plain": json.loads((out / "eval_plain.json").read_text()), "shuffled": json.loads(shuffled.read_text())}
     from training.gallery import write_gallery
 
     drawn = write_gallery(sim, ann, out / "val_predictions.json", out / "gallery", per_side=args.gallery)

@@ -38,6 +38,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from models.inputs import per_command
 from models.registry import call_with_config
 
 COLOUR_WORDS = ("white", "black", "silver", "grey|gray", "red", "blue", "green", "yellow", "orange", "brown")
@@ -123,9 +124,7 @@ class AttributeGrounding(nn.Module):
         cloud and its output is gathered per command."""
         cell_logits = self.image_head(image_bev)
         log_p = torch.log_softmax(cell_logits.float(), dim=1)                     # (C, K, H, W)
-        if cloud_index is not None:
-            index = cloud_index.to(cell_logits.device)
-            cell_logits, log_p = cell_logits[index], log_p[index]                 # (B, K, H, W)
+        cell_logits, log_p = per_command(cell_logits, cloud_index), per_command(log_p, cloud_index)  # (B, K, H, W)
         if not self.text_gradient:
             tokens = tokens.detach()
         attention = self.token_attention(tokens).squeeze(-1).masked_fill(~mask.to(tokens.device), float("-inf"))

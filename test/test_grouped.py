@@ -90,15 +90,29 @@ def test_grouped_batch_gives_the_per_command_outputs_in_eval_mode(image):
     torch.testing.assert_close(pred_g["boxes"], pred_f["boxes"], rtol=1e-4, atol=1e-4)
 
 
-def test_grouped_train_loss_matches_per_command_with_dense_softmax():
+@pytest.mark.parametrize("late", [False, True])
+def test_grouped_train_loss_and_gradients_match_per_command_with_dense_softmax(late):
+    """The gather of per-cloud maps to commands (models.inputs.per_command) must sum each cloud's gradient over
+    its commands: the grouped batch's parameter gradients equal those of the cloud repeated per command."""
     torch.manual_seed(0)
     cfg = config()
     cfg["model"]["loss"]["gamma"] = 1.0  # no random mask, so both losses are deterministic
+    cfg["model"]["fusion"].update(late=late, word_attention=8 if late else 0)
     model = build_model(cfg).eval()  # eval: BatchNorm statistics do not depend on the batch layout
     groups = clouds()
     grouped, flat = collate_grouped(groups), collate([s for g in groups for s in g])
-    lg, lf = model.loss(model(grouped), grouped), model.loss(model(flat), flat)
-    torch.testing.assert_close(lg["loss"], lf["loss"], rtol=1e-4, atol=1e-5)
+    grads = []
+    for batch in (grouped, flat):
+        model.zero_grad(set_to_none=True)
+        loss = model.loss(model(batch), batch)
+        loss["loss"].backward()
+        grads.append((loss["loss"].detach(), {n: p.grad.clone() for n, p in model.named_parameters()
+                                              if p.grad is not None}))
+    (lg, gg), (lf, gf) = grads
+    torch.testing.assert_close(lg, lf, rtol=1e-4, atol=1e-5)
+    assert set(gg) == set(gf) and any(n.startswith("point_encoder") for n in gg)
+    for name in gf:
+        torch.testing.assert_close(gg[name], gf[name], rtol=1e-3, atol=1e-5, msg=name)
 
 
 def test_aux_detection_loss_is_present_finite_and_trains_its_head():

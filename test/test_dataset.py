@@ -199,7 +199,8 @@ def test_boxes_to_frame_matches_the_devkit_box_for_any_rotation():
 
 
 def test_dataset_boxes_follow_the_devkit_chain(sim_dataroot, nusc):
-    commands = [c for split in ("train", "val") for c in load_commands(sim_dataroot / "talk2car" / f"{split}_commands.json")]
+    commands = [c for split in ("train", "val")
+                for c in load_commands(sim_dataroot / "talk2car" / f"{split}_commands.json")]
     dataset = Talk2CarDataset(sim_dataroot, commands, nusc=nusc, with_all_boxes=True)
     keyframes_checked = set()
     for i, command in enumerate(dataset.commands):

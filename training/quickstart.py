@@ -209,8 +209,8 @@ def _main(argv=None) -> int:
     run_step("annotations", [py, "-m", "training.annotations", "--dataroot", str(sim), "--commands",
                              str(sim / "talk2car" / "val_commands.json"), "--out", str(ann)], done=ann)
     # the trainer evaluated RUN/model on val once (the same evaluation as training.evaluate, same files): reused
-    for name in ("val.json", "val_predictions.json"):
-        shutil.copyfile(run / name, out / ("eval_plain.json" if name == "val.json" else name))
+    shutil.copyfile(run / "val.json", out / "eval_plain.json")
+    shutil.copyfile(run / "val_predictions.json", out / "val_predictions.json")
     shuffled = out / "eval_shuffled.json"
     timings["evaluate_shuffled"] = run_step(
         "evaluate (shuffled)", [py, "-m", "training.evaluate", "--checkpoint", str(run / "model"), "--dataroot",

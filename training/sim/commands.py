@@ -396,10 +396,8 @@ def make_commands(referable: list[ObjectView], objects: list[ObjectView], n: int
         if len(out) >= n:
             break
         target = referable[i]
-        if i not in programs:
+        if i not in programs or programs[i] is not None:  # a second command of a target: maybe another program
             programs[i] = find_program(target, objects, rng, cache=cache)
-        elif programs[i] is not None:
-            programs[i] = find_program(target, objects, rng, cache=cache)  # a second command: maybe another program
         if programs[i] is None:
             continue
         grammar = grammars[int(rng.integers(len(grammars)))] if len(grammars) > 1 else grammars[0]

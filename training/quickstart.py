@@ -43,8 +43,8 @@ DEFAULT_COMMANDS_PER_KEYFRAME = (6, 12)
 CALIBRATION_STEPS = (10, 30)     # steps/s measured between these two logged steps of a throwaway run
 # kept for what follows the training steps (the trainer's start-up, save and val evaluation, the shuffled
 # evaluation, gallery, table), in training steps of this machine, so that it scales with the machine as they do:
-# 65 s in a clean-clone quick start on a 2-core host (the dataset index vectorised, val evaluated once), ~220 of its
-# steps at the 1.15x faster step that followed, + 30 %
+# 65 s in a clean-clone quick start on a 2-core host (the dataset index vectorised, val evaluated once), ~220 steps
+# at the 3.35 steps/s its next quick start calibrated, + 30 %
 RESERVE_STEPS = 300
 MIN_STEPS = 50
 LANGUAGE_BAR = 0.25              # shuffled commands may keep at most this share of BEV AP@A

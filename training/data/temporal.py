@@ -32,7 +32,8 @@ import numpy as np
 
 from models.inputs import front_camera_mask
 from models.tracking import pose_matrix
-from training.data.nuscenes import LIDAR_CHANNEL, Talk2CarDataset, annotation_box_in_lidar
+from training.data.nuscenes import (LIDAR_CHANNEL, Talk2CarDataset, annotation_box_in_lidar,
+                                     annotation_boxes_in_lidar)
 
 FORMAT = "lidar_grounding_temporal/1"
 DEFAULT_FRAMES = 6
@@ -139,14 +140,13 @@ def keyframe_objects(dataset: Talk2CarDataset, sample_token: str) -> list[dict]:
     from training.inference import box_record
 
     nusc = dataset.nusc
-    sd = _lidar_sd(nusc, sample_token)
+    records = [nusc.get("sample_annotation", token) for token in nusc.get("sample", sample_token)["anns"]]
+    records = [(r, to_super_class(r["category_name"])) for r in records]
+    records = [(r, category) for r, category in records if category is not None]
+    boxes = annotation_boxes_in_lidar(nusc, [r["token"] for r, _ in records], _lidar_sd(nusc, sample_token))
     objects = []
-    for token in nusc.get("sample", sample_token)["anns"]:
-        record = nusc.get("sample_annotation", token)
-        category = to_super_class(record["category_name"])
-        if category is None:
-            continue
-        geometry = box_record("", annotation_box_in_lidar(nusc, token, sd))
+    for (record, category), box in zip(records, boxes):
+        geometry = box_record("", box)
         objects.append({"instance_token": record["instance_token"], "category": category,
                         **{k: geometry[k] for k in ("center", "size", "yaw")}})
     return objects

@@ -169,8 +169,10 @@ def _graph_modules():
 
     class WindowAttentionGraph(nn.Module):
         """``models.wsa.WindowAttention`` on a fixed grid, written for the engines: the padding mask is a constant
-        additive one (0 / -inf, every window has a real key) and the windows keep a (B, windows) layout, instead of
-        scaled_dot_product_attention's exported boolean mask and NaN guard (a Where over every attention weight)."""
+        additive one (0 / -inf, every window has a real key) instead of scaled_dot_product_attention's exported
+        boolean mask and NaN guard (a Where over every attention weight), and the attention is 4D (the windows of
+        every command on one batch axis): OpenVINO's CPU plugin fuses a 4D MatMul -> Softmax -> MatMul into one
+        kernel, and ran the 5D one as three nodes."""
 
         def __init__(self, attn, grid_shape):
             super().__init__()
@@ -192,14 +194,14 @@ def _graph_modules():
                 x = torch.nn.functional.pad(x, (0, 0, 0, self.pad_w, 0, self.pad_h))
             hp, wp = h + self.pad_h, w + self.pad_w
             n = (hp // s) * (wp // s)
-            windows = x.reshape(b, hp // s, s, wp // s, s, c).permute(0, 1, 3, 2, 4, 5).reshape(b, n, s * s, c)
-            qkv = self.qkv(windows).reshape(b, n, s * s, 3, heads, c // heads).permute(3, 0, 1, 4, 2, 5)
-            q, k, v = qkv[0], qkv[1], qkv[2]  # (B, windows, heads, s*s, d)
-            scores = torch.matmul(q, k.transpose(-1, -2)) * (float(c // heads) ** -0.5)
+            windows = x.reshape(b, hp // s, s, wp // s, s, c).permute(0, 1, 3, 2, 4, 5).reshape(b * n, s * s, c)
+            qkv = self.qkv(windows).reshape(b * n, s * s, 3, heads, c // heads).permute(2, 0, 3, 1, 4)
+            q, k, v = qkv[0], qkv[1], qkv[2]  # (B * windows, heads, s*s, d)
+            scores = torch.matmul(q * (float(c // heads) ** -0.5), k.transpose(-1, -2))
             if self.padded:
-                scores = scores + self.mask
+                scores = scores + self.mask.repeat(b, 1, 1, 1)
             out = torch.matmul(torch.softmax(scores, dim=-1), v)
-            out = self.proj(out.permute(0, 1, 3, 2, 4).reshape(b, n, s * s, c))
+            out = self.proj(out.transpose(1, 2).reshape(b * n, s * s, c))
             out = out.reshape(b, hp // s, wp // s, s, s, c).permute(0, 1, 3, 2, 4, 5).reshape(b, hp, wp, c)
             return out[:, :h, :w]
 
@@ -273,7 +275,7 @@ def _graph_modules():
                 maps["heatmap"] = self.rerank(maps["heatmap"], fused, text_tokens, text_mask)
             return tuple(maps[name] for name in HEAD_OUTPUTS)
 
-    return TextGraph, FrameGraph
+    return TextGraph, FrameGraph, WindowAttentionGraph
 
 
 def _head_grid(model) -> tuple[int, int]:
@@ -370,7 +372,7 @@ def export_model(model, config: dict, out_dir, fmt: str = "onnx", source: Option
         raise FileExistsError(f"{out_dir} exists and is not empty")
     out_dir.mkdir(parents=True, exist_ok=True)
     model = model.eval()
-    TextGraph, FrameGraph = _graph_modules()
+    TextGraph, FrameGraph, _ = _graph_modules()
     text_graph, frame_graph = TextGraph(model.text_encoder), FrameGraph(model)
     frame_inputs, text_inputs = _example_inputs(model)
     with torch.no_grad():  # two commands on the cloud, so the command axis is not taken for a broadcast 1

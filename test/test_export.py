@@ -10,6 +10,7 @@ on painted points).
 """
 import json
 import os
+import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -233,6 +234,29 @@ def test_the_main_jobs_painted_model_equals_torch_on_the_real_sweep_and_val_keyf
     maps = torch_backend.head_maps(batch, torch_backend.encode_text(batch["commands"]))
     top2 = maps["heatmap"].flatten(1).topk(2, dim=1).values
     assert (top2[:, 0] - top2[:, 1]).min() > 1e-3, "heatmap argmax nearly tied: train the fixture longer"
+
+
+@pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64"), reason="OpenVINO fuses attention on x86 CPUs")
+@pytest.mark.parametrize("commands", [1, 3])
+def test_window_attention_is_one_fused_kernel_on_openvino(commands, tmp_path):
+    """The engine graph's window attention (4D, padding mask) runs in OpenVINO's fused attention kernel: no MatMul
+    or Softmax node of its own (the 5D form ran as three nodes, 1.2x the time), and equals the torch block."""
+    import openvino as ov
+
+    from models.export import _graph_modules, _onnx_export
+    from models.wsa import WindowAttention
+
+    torch.manual_seed(0)
+    attn = WindowAttention(32, 2, 8).eval()
+    graph = _graph_modules()[2](attn, (20, 12)).eval()  # padded to 24 x 16
+    x = torch.randn(commands, 20, 12, 32)
+    _onnx_export(graph, (x,), ["x"], ["y"], {}, tmp_path / "attention.onnx")
+    compiled = ov.Core().compile_model(ov.convert_model(str(tmp_path / "attention.onnx")), "CPU",
+                                       {"INFERENCE_PRECISION_HINT": "f32"})
+    layers = {op.get_rt_info()["layerType"].astype(str) for op in compiled.get_runtime_model().get_ordered_ops()}
+    assert not layers & {"MatMul", "Softmax"}, sorted(layers)
+    with torch.no_grad():
+        np.testing.assert_allclose(compiled(x.numpy())[0], attn(x).numpy(), rtol=0, atol=1e-5)
 
 
 def test_text_graph_and_tokenizer_equal_torch(backends):

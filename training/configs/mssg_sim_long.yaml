@@ -1,11 +1,11 @@
-# The embedded default's long schedule (issue 14): the main job's mssg_late_sim (late fusion, grouped batches, the
-# auxiliary detection head) trained 11,136 steps (5x the main job's), a fixed step count whatever the dataroot's size,
-# sized to finish well within 2 hours on 2 CPU cores. Resumable:
+# The embedded default's long schedule (issue 14): the main job's recipe (mssg_paint_sim: late fusion, grouped
+# batches of one keyframe, the auxiliary detection head, word attention, the Gaussian target, painted points) trained
+# 20,000 steps, a fixed step count whatever the dataroot's size, sized to finish within 2 hours on 2 CPU cores
+# (about 100 minutes at the 3.35 steps/s of a 2-core host with a 67 GFLOP/s matmul). Meant for twice the main job's
+# scenes: python -m training.sim --out D --seed 0 --train 32000 --commands-per-keyframe 6 12. Resumable:
 # python -m training.train ... --resume continues from RUN/last/ (saved every 500 steps). RUN/model is the last
-# step; nothing is selected on val. With word attention, the Gaussian target and BERT layer 0 frozen, on the main job's
-# data: held out (seed 11) 61.9 BEV AP@A in 58 min of training on 2 threads of a 95 GFLOP/s machine (README).
-_base_: mssg_late_sim.yaml
+# step; nothing is selected on val.
+_base_: mssg_paint_sim.yaml
 train:
-  batch_size: 2         # 2 keyframes per step, as measured (the main job now steps 1 keyframe at a time)
-  steps: 11136          # 48 epochs of the default 2,000-command dataroot (232 steps of 2 keyframes each)
+  steps: 20000
   save_every_steps: 500

@@ -140,8 +140,8 @@ def keyframe_objects(dataset: Talk2CarDataset, sample_token: str) -> list[dict]:
     from training.inference import box_record
 
     nusc = dataset.nusc
-    records = [nusc.get("sample_annotation", token) for token in nusc.get("sample", sample_token)["anns"]]
-    records = [(r, to_super_class(r["category_name"])) for r in records]
+    annotations = [nusc.get("sample_annotation", token) for token in nusc.get("sample", sample_token)["anns"]]
+    records = [(r, to_super_class(r["category_name"])) for r in annotations]
     records = [(r, category) for r, category in records if category is not None]
     boxes = annotation_boxes_in_lidar(nusc, [r["token"] for r, _ in records], _lidar_sd(nusc, sample_token))
     objects = []

@@ -1,8 +1,8 @@
 # The embedded default's long schedule (issue 14): the main job's recipe (mssg_paint_sim: late fusion, grouped
 # batches of one keyframe, the auxiliary detection head, word attention, the Gaussian target, painted points) trained
 # 20,000 steps, a fixed step count whatever the dataroot's size, sized for 2 hours on 2 CPU cores: 68 minutes of
-# training (4.89 steps/s) on a 2-core host with a 124-144 GFLOP/s 2-thread matmul, about 80 minutes with the
-# simulation and the evaluations (a 2-core host on a slow day, matmul 27-67 GFLOP/s: 1.6-3.0 steps/s, 2-3.5 hours).
+# training (4.89 steps/s) on a 2-core host with a 124-144 GFLOP/s 2-thread matmul, before the simulation and the
+# evaluations (a 2-core host on a slow day, matmul 27-67 GFLOP/s: 1.6-3.0 steps/s, 2-3.5 hours).
 # There, held out 68.3 / 51.6 BEV AP@A / @B against the main job's 46.0 (README). Meant for twice the main job's
 # scenes: python -m training.sim --out D --seed 0 --train 32000 --commands-per-keyframe 6 12. Resumable:
 # python -m training.train ... --resume continues from RUN/last/ (saved every 500 steps). RUN/model is the last

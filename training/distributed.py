@@ -54,6 +54,14 @@ def all_reduce_mean(value: float, info: DistInfo, device: str) -> float:
     return float(t.item()) / info.world_size
 
 
+def borrow_idle_threads(info: DistInfo) -> None:
+    """On the main rank, while the others wait at a barrier (the final evaluation): use their threads too, so a
+    torchrun run of P processes x T threads evaluates on this host's P x T threads rather than T."""
+    local = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+    if info.enabled and local > 1:
+        torch.set_num_threads(torch.get_num_threads() * local)
+
+
 def shutdown(info: DistInfo) -> None:
     if info.enabled and dist.is_initialized():
         dist.destroy_process_group()

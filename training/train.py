@@ -371,8 +371,10 @@ def train(args) -> dict:
                           if torch.is_tensor(v) and v.numel() == 1}
                 record.update({f"{k}_total": dist_utils.all_reduce_mean(v, info, device) * info.world_size
                                for k, v in counted.items()})
+                # cpu_s: every rank's CPU time together, so that a torchrun run's cost counts all its processes
+                cpu_s = dist_utils.all_reduce_mean(time.process_time() - c0, info, device) * info.world_size
                 record.update(type="train", step=step, epoch=epoch, lr=scheduler.get_last_lr()[0],
-                              elapsed_s=round(time.time() - t0, 2), cpu_s=round(time.process_time() - c0, 2))
+                              elapsed_s=round(time.time() - t0, 2), cpu_s=round(cpu_s, 2))
                 metrics.write(record)
                 bar.set_postfix(loss=f"{record['loss']:.3f}", lr=f"{record['lr']:.2e}")
             bar.update(1)
@@ -394,6 +396,7 @@ def train(args) -> dict:
     evaluate_and_keep_best(step // steps_per_epoch)
     result = {}
     if info.is_main:  # RUN/model is fixed now: evaluate it on val, once
+        dist_utils.borrow_idle_threads(info)
         selected = "last" if dev_set is None else "best_dev"
         if best_step != step:
             load_weights(model, out / "model" / "model.safetensors")

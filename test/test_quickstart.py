@@ -12,13 +12,16 @@ def _result(hit_first_only: bool) -> dict:
     return evaluate_predictions(preds, anns)
 
 
-def _fake_step(result: dict, commands: list | None = None):
+def _fake_step(result: dict, commands: list | None = None, step_envs: list | None = None):
     """A stand-in for quickstart.run_step: the done file appears, and the trainer's val evaluation beside it."""
     import json
 
-    def step(name, cmd, done=None):
+    envs = step_envs if step_envs is not None else []
+
+    def step(name, cmd, done=None, env=None):
         if commands is not None:
             commands.append(cmd)
+            envs.append(env)
         if done is not None and not done.exists():
             done.parent.mkdir(parents=True, exist_ok=True)
             done.write_text(json.dumps(result) if done.suffix == ".json" else "")
@@ -66,7 +69,7 @@ def test_main_job_writes_only_under_out_and_leaves_docs_images_alone(tmp_path, m
     (out / "mssg").mkdir(parents=True)
     (out / "mssg" / "metrics.jsonl").write_text(json.dumps({"type": "train", "step": 100, "elapsed_s": 40.0,
                                                             "cpu_s": 70.0}) + "\n")
-    assert quickstart.main(["--out", str(out), "--max-steps", "100"]) == 0
+    assert quickstart.main(["--out", str(out), "--max-steps", "100", "--processes", "1"]) == 0
     assert "training cost: 100 steps, 40 s wall, 70 s CPU, 2.50 steps/s" in (out / "table.md").read_text()
     assert json.loads((out / "eval_plain.json").read_text()) == _result(False)  # the trainer's val evaluation
     assert not any("training.evaluate" in c and "--shuffle-commands" not in c for c in commands)
@@ -97,16 +100,17 @@ def test_gallery_refresh_docs_copies_the_first_best_and_worst_case(tmp_path):
 
 def test_budget_sets_the_schedule_from_the_measured_rate_and_max_steps_reproduces_it(tmp_path, monkeypatch, capsys):
     """--budget-minutes: the calibrated steps/s fills what is left of the budget; the chosen N is printed with the
-    machine's matmul GFLOP/s, kept for a resume, and --max-steps N passes exactly N to training."""
+    machine's matmul GFLOP/s, kept for a resume, and --max-steps N passes exactly N to training, on --processes
+    processes."""
     import json
+    import sys
 
     import training.quickstart as quickstart
 
-    commands = []
-    fake_step = _fake_step(_result(False), commands)
-
-    monkeypatch.setattr(quickstart, "run_step", fake_step)
-    monkeypatch.setattr(quickstart, "calibrate", lambda *a, **k: 10.0)
+    commands, envs, calibrated = [], [], []
+    monkeypatch.setattr(quickstart, "run_step", _fake_step(_result(False), commands, envs))
+    monkeypatch.setattr(quickstart, "calibrate", lambda *a, **k: calibrated.append(a) or 10.0)
+    monkeypatch.setenv("OMP_NUM_THREADS", "4")
     monkeypatch.setattr("training.gallery.write_gallery", lambda *a, **k: {"best": [], "worst": []})
     assert quickstart.main(["--out", str(tmp_path / "a"), "--budget-minutes", "2"]) == 0
     plan = json.loads((tmp_path / "a" / "schedule.json").read_text())
@@ -115,8 +119,12 @@ def test_budget_sets_the_schedule_from_the_measured_rate_and_max_steps_reproduce
     assert int(10.0 * 110) - quickstart.RESERVE_STEPS <= plan["steps"] <= int(10.0 * 120) - quickstart.RESERVE_STEPS
     train = next(c for c in commands if "training.train" in c)
     assert f"train.steps={plan['steps']}" in train
+    # the default recipe: two processes of one keyframe each (torchrun), calibrated so, the threads shared
+    assert train[1:4] == ["-m", "torch.distributed.run", "--standalone"] and "--nproc_per_node=2" in train
+    assert envs[commands.index(train)]["OMP_NUM_THREADS"] == "2"
+    assert calibrated[0][-1] == 2 and plan["processes"] == 2
     printed = capsys.readouterr().out
-    assert f"--max-steps {plan['steps']}" in printed and "GFLOP/s" in printed
+    assert f"--max-steps {plan['steps']} --processes 2" in printed and "GFLOP/s" in printed
     assert quickstart.budget_steps(2.0, 600.0, 100.0) == (600 - 100) * 2 - quickstart.RESERVE_STEPS
     assert quickstart.budget_steps(4.0, 600.0, 100.0) == (600 - 100) * 4 - quickstart.RESERVE_STEPS  # a faster machine
     assert quickstart.budget_steps(2.0, 60.0, 100.0) == quickstart.MIN_STEPS
@@ -124,13 +132,17 @@ def test_budget_sets_the_schedule_from_the_measured_rate_and_max_steps_reproduce
     assert simulate[simulate.index("--train") + 1] == str(quickstart.DEFAULT_TRAIN_COMMANDS)
     at = simulate.index("--commands-per-keyframe")
     assert simulate[at + 1:at + 3] == [str(v) for v in quickstart.DEFAULT_COMMANDS_PER_KEYFRAME]
-    commands.clear()
+    commands.clear(), envs.clear()
     assert quickstart.main(["--out", str(tmp_path / "b"), "--max-steps", "77", "--train-commands", "500",
                             "--commands-per-keyframe", "3", "7"]) == 0
     assert "train.steps=77" in next(c for c in commands if "training.train" in c)
     simulate = next(c for c in commands if "training.sim" in c)
     assert simulate[simulate.index("--train") + 1] == "500"
     assert simulate[simulate.index("--commands-per-keyframe") + 1:][:2] == ["3", "7"]
+    commands.clear(), envs.clear()
+    assert quickstart.main(["--out", str(tmp_path / "c"), "--max-steps", "5", "--processes", "1"]) == 0
+    train = next(c for c in commands if "training.train" in c)
+    assert train[:3] == [sys.executable, "-m", "training.train"] and envs[commands.index(train)] is None
 
 
 def test_calibration_measures_training_steps_per_second(sim_dataroot, tmp_path):
@@ -141,3 +153,15 @@ def test_calibration_measures_training_steps_per_second(sim_dataroot, tmp_path):
     rate = calibrate(sys.executable, "mssg_sim.yaml", ["train.batch_size=2"], sim_dataroot, tmp_path / "cal")
     assert 0.05 < rate < 500
     assert not (tmp_path / "cal").exists()  # the throwaway run is removed
+
+
+def test_calibration_on_two_processes_runs_torchrun(sim_dataroot, tmp_path, monkeypatch):
+    """The main job's default launch: torchrun --standalone from the quick start, each process half the threads."""
+    import sys
+
+    from training.quickstart import calibrate
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    overrides = ["train.group_by_keyframe=true", "train.batch_size=1", "train.steps=40"]
+    rate = calibrate(sys.executable, "mssg_sim.yaml", overrides, sim_dataroot, tmp_path / "cal", processes=2)
+    assert 0.05 < rate < 500

@@ -5,10 +5,11 @@
 Steps (each skipped when its output already exists, so a rerun resumes):
 1. `python -m training.sim --out OUT/sim --train 16000 --commands-per-keyframe 6 12` (the embedded nuScenes-format
    dataroot: 4x the simulator's default scenes, twice its commands per train keyframe),
-2. `python -m training.train --config mssg_paint_sim.yaml --out OUT/mssg --set train.steps=N`: the same wall time on
-   every machine. A short calibration run measures this machine's steps/s, and N fills what is left of
-   `--budget-minutes` after simulating and before evaluating; N is printed, and `--max-steps N` reproduces the
-   run exactly (no calibration) on any machine,
+2. `torchrun --nproc_per_node 2 -m training.train --config mssg_paint_sim.yaml --out OUT/mssg --set train.steps=N`:
+   two training processes of one keyframe each (`--processes`; each with half the threads), so a step is two
+   keyframes; the same wall time on every machine. A short calibration run measures this machine's steps/s, and N
+   fills what is left of `--budget-minutes` after simulating and before evaluating; N is printed, and
+   `--max-steps N --processes P` reproduces the run exactly (no calibration) on any machine,
 3. val: the trainer's own evaluation of its model (copied to OUT/eval_plain.json, OUT/val_predictions.json) and
    `python -m training.evaluate --shuffle-commands` (does the language matter?),
 4. a gallery of BEV pictures (best and worst cases),
@@ -40,6 +41,10 @@ DEFAULT_TRAIN_COMMANDS = 16000
 # AP@A on the dev dataroot (34.9 against 31.4) for 1.33x the CPU per step (the scenes' BEV is computed once per
 # keyframe, whatever its number of commands)
 DEFAULT_COMMANDS_PER_KEYFRAME = (6, 12)
+# two processes of one keyframe each: on a 2-core host, back to back with one 2-thread process, 3.90 steps of
+# 2 keyframes against 4.53 of 1 keyframe per second, 1.72x the keyframes (intra-op threads scale poorly on this
+# model's small ops; two processes keep both cores busy)
+DEFAULT_PROCESSES = 2
 CALIBRATION_STEPS = (10, 30)     # steps/s measured between these two logged steps of a throwaway run
 # kept for what follows the training steps (the trainer's start-up, save and val evaluation, the shuffled
 # evaluation, gallery, table), in training steps of this machine, so that it scales with the machine as they do:
@@ -50,17 +55,32 @@ MIN_STEPS = 50
 LANGUAGE_BAR = 0.25              # shuffled commands may keep at most this share of BEV AP@A
 
 
-def calibrate(py: str, config: str, overrides: list[str], dataroot: Path, folder: Path) -> float:
-    """This machine's training steps/s for the config: a throwaway run of CALIBRATION_STEPS[1] steps, timed
-    between two logged steps so that start-up and the first (slow) steps do not count."""
+def trainer(py: str, processes: int) -> tuple[list[str], dict | None]:
+    """The command prefix that starts ``training.train`` on ``processes`` processes (torchrun, gloo on this host's
+    loopback) and their environment: this job's threads (OMP_NUM_THREADS, else the CPU count) shared among them."""
+    if processes < 1:
+        raise ValueError(f"--processes must be >= 1, got {processes}")
+    if processes == 1:
+        return [py, "-m", "training.train"], None
+    threads = int(os.environ.get("OMP_NUM_THREADS") or os.cpu_count() or 1)
+    env = {**os.environ, "OMP_NUM_THREADS": str(max(1, threads // processes))}
+    return [py, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={processes}",
+            "-m", "training.train"], env
+
+
+def calibrate(py: str, config: str, overrides: list[str], dataroot: Path, folder: Path, processes: int = 1) -> float:
+    """This machine's training steps/s for the config on ``processes`` processes: a throwaway run of
+    CALIBRATION_STEPS[1] steps, timed between two logged steps so that start-up and the first (slow) steps do not
+    count."""
     shutil.rmtree(folder, ignore_errors=True)
     first, last = CALIBRATION_STEPS
-    cmd = [py, "-m", "training.train", "--config", config, "--out", str(folder), "--dataroot", str(dataroot),
+    launch, env = trainer(py, processes)
+    cmd = [*launch, "--config", config, "--out", str(folder), "--dataroot", str(dataroot),
            "--max-steps", str(last), "--quiet", "--set", f"train.log_every={first}", "--set", "eval.max_commands=4",
            "--set", "train.save_every_steps=0"]
     for item in overrides:
         cmd += ["--set", item]
-    run_step("calibrate", cmd)
+    run_step("calibrate", cmd, env=env)
     records = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
     elapsed = {r["step"]: r["elapsed_s"] for r in records if r.get("type") == "train"}
     shutil.rmtree(folder, ignore_errors=True)
@@ -74,13 +94,14 @@ def budget_steps(steps_per_s: float, budget_s: float, spent_s: float) -> int:
     return max(MIN_STEPS, int((budget_s - spent_s) * steps_per_s) - RESERVE_STEPS)
 
 
-def run_step(name: str, cmd: list[str], done: Path | None = None) -> float:
+def run_step(name: str, cmd: list[str], done: Path | None = None, env: dict | None = None) -> float:
     if done is not None and done.exists():
         log.info("[%s] already done (%s exists), skipping", name, done)
         return 0.0
-    log.info("[%s] %s", name, " ".join(cmd))
+    threads = f"OMP_NUM_THREADS={env['OMP_NUM_THREADS']} " if env and "OMP_NUM_THREADS" in env else ""
+    log.info("[%s] %s%s", name, threads, " ".join(cmd))
     t0 = time.time()
-    subprocess.run(cmd, check=True)
+    subprocess.run(cmd, check=True, env=env)
     elapsed = time.time() - t0
     log.info("[%s] done in %.0f s", name, elapsed)
     return elapsed
@@ -160,6 +181,10 @@ def _main(argv=None) -> int:
     p.add_argument("--max-steps", type=int, default=None,
                    help="train exactly this many optimizer steps (the number a budgeted run printed): reproduces that "
                         "run on any machine; skips the calibration")
+    p.add_argument("--processes", type=int, default=DEFAULT_PROCESSES,
+                   help="training processes (torchrun on this host, gloo), one keyframe each per step, the job's "
+                        "threads shared among them; part of the recipe: a step is this many keyframes, so "
+                        "--max-steps N reproduces a run only with the same --processes")
     p.add_argument("--gallery", type=int, default=6, help="best and worst cases to draw")
     p.add_argument("--readme-pictures", type=Path, default=None,
                    help="also copy one success and one failure case into this folder (e.g. docs/images, the README's "
@@ -171,8 +196,9 @@ def _main(argv=None) -> int:
     py = sys.executable
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    if args.budget_minutes <= 0 or (args.max_steps is not None and args.max_steps < 1) or args.train_commands < 1:
-        raise ValueError("--budget-minutes must be > 0, --max-steps and --train-commands >= 1")
+    if (args.budget_minutes <= 0 or (args.max_steps is not None and args.max_steps < 1) or args.train_commands < 1
+            or args.processes < 1):
+        raise ValueError("--budget-minutes must be > 0, --max-steps, --train-commands and --processes >= 1")
     from training.machine import matmul_gflops
 
     started = time.time()
@@ -183,27 +209,30 @@ def _main(argv=None) -> int:
                                                 "--train", str(args.train_commands), "--commands-per-keyframe",
                                                 *(str(v) for v in args.commands_per_keyframe)],
                                    done=sim / "talk2car" / "val_commands.json")
-    train_cmd = [py, "-m", "training.train", "--config", args.config, "--out", str(run), "--dataroot", str(sim)]
-    for item in args.overrides:
-        train_cmd += ["--set", item]
-    schedule = out / "schedule.json"  # the step count a resumed run must keep
+    schedule = out / "schedule.json"  # the step count (and processes) a resumed run must keep
     if args.max_steps is not None:
-        plan = {"steps": args.max_steps, "source": "--max-steps"}
+        plan = {"steps": args.max_steps, "source": "--max-steps", "processes": args.processes}
     elif schedule.is_file():
         plan = json.loads(schedule.read_text())
     else:
-        steps_per_s = calibrate(py, args.config, args.overrides, sim, out / "calibration")
+        steps_per_s = calibrate(py, args.config, args.overrides, sim, out / "calibration", args.processes)
         plan = {"steps": budget_steps(steps_per_s, 60.0 * args.budget_minutes, time.time() - started),
                 "source": f"--budget-minutes {args.budget_minutes:g}", "steps_per_s": round(steps_per_s, 3),
-                "matmul_gflops": round(gflops, 1)}
+                "matmul_gflops": round(gflops, 1), "processes": args.processes}
     schedule.write_text(json.dumps(plan, indent=1) + "\n")
+    processes = int(plan.get("processes", 1))
+    reproduce = f"--max-steps {plan['steps']} --processes {processes}"
     rate = f" at {plan['steps_per_s']} steps/s measured here" if "steps_per_s" in plan else ""
-    log.info("training %d steps (%s%s); reproduce this run on any machine with --max-steps %d",
-             plan["steps"], plan["source"], rate, plan["steps"])
+    log.info("training %d steps on %d process(es) (%s%s); reproduce this run on any machine with %s",
+             plan["steps"], processes, plan["source"], rate, reproduce)
+    launch, train_env = trainer(py, processes)
+    train_cmd = [*launch, "--config", args.config, "--out", str(run), "--dataroot", str(sim)]
+    for item in args.overrides:
+        train_cmd += ["--set", item]
     train_cmd += ["--set", f"train.steps={plan['steps']}"]
     if (run / "last" / "model.safetensors").exists() and not (run / "done").exists():
         train_cmd.append("--resume")
-    timings["train"] = run_step("train", train_cmd, done=run / "done")
+    timings["train"] = run_step("train", train_cmd, done=run / "done", env=train_env)
     (run / "done").touch()
     ann = out / "val_annotations.json"
     run_step("annotations", [py, "-m", "training.annotations", "--dataroot", str(sim), "--commands",
@@ -228,9 +257,9 @@ def _main(argv=None) -> int:
         "### By tag", tag_markdown(evals["plain"]),
         "timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items() if v)
         + f"; total {time.time() - started:.0f}",
-        f"machine: 2048^2 fp32 matmul {gflops:.0f} GFLOP/s; trained {plan['steps']} steps ({plan['source']}"
-        + (f", {plan['steps_per_s']} steps/s" if "steps_per_s" in plan else "")
-        + f"); reproduce with `python -m training.quickstart --max-steps {plan['steps']}`",
+        f"machine: 2048^2 fp32 matmul {gflops:.0f} GFLOP/s; trained {plan['steps']} steps on {processes} "
+        f"process(es) ({plan['source']}" + (f", {plan['steps_per_s']} steps/s" if "steps_per_s" in plan else "")
+        + f"); reproduce with `python -m training.quickstart {reproduce}`",
         cost_line(run),
     ])
     (out / "table.md").write_text(table + "\n")

@@ -76,6 +76,8 @@ def test_torchrun_two_cpu_processes(sim_dataroot, tmp_path, grouped):
     assert result.returncode == 0, result.stderr[-3000:]
     steps = [r["step"] for r in _records(run, "train")]
     assert steps == [1, 2, 3], f"rank 0 alone logs each step once: {steps}"
+    # the world size is part of the recipe, so training.report does not take this run for a one-process one
+    assert json.loads((run / "config.json").read_text())["provenance"]["world_size"] == 2
     assert (run / "model" / "model.safetensors").is_file() and (run / "last" / "training_state.json").is_file()
     load_model(run / "model")
 

@@ -349,7 +349,8 @@ def cost_table(runs) -> str:
         lines.append(f"| `{c['run']}` | {c['steps']} | {c['wall_s']:.0f} | {c['cpu_s']:.0f} | {c['steps_per_s']:.2f} |")
     lines.append(f"| total | | {total_wall:.0f} | {total_cpu:.0f} | |")
     return "\n".join(lines) + ("\n\nTraining only (from metrics.jsonl, up to the last logged step; evaluation not "
-                               "included). CPU s is the training process's CPU time (all its threads).")
+                               "included). CPU s is the training's CPU time (all its threads; under torchrun, "
+                               "all its ranks).")
 
 
 # -------------------------------------------------------------------------------------- simulated-data analyses

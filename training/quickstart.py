@@ -41,9 +41,9 @@ DEFAULT_TRAIN_COMMANDS = 16000
 # AP@A on the dev dataroot (34.9 against 31.4) for 1.33x the CPU per step (the scenes' BEV is computed once per
 # keyframe, whatever its number of commands)
 DEFAULT_COMMANDS_PER_KEYFRAME = (6, 12)
-# two processes of one keyframe each: on a 2-core host, back to back with one 2-thread process, 3.90 steps of
-# 2 keyframes against 4.53 of 1 keyframe per second, 1.72x the keyframes (intra-op threads scale poorly on this
-# model's small ops; two processes keep both cores busy)
+# two processes of one keyframe each: on a 2-core host, back to back with one 2-thread process, 1.22-1.72x the
+# keyframes per second in three rounds (intra-op threads scale poorly on this model's small ops); the two quick
+# starts back to back: 1,708 steps of 2 keyframes against 2,653 of 1, held out +1.2 ± 1.0 (one seed each; README)
 DEFAULT_PROCESSES = 2
 CALIBRATION_STEPS = (10, 30)     # steps/s measured between these two logged steps of a throwaway run
 # kept for what follows the training steps (the trainer's start-up, save and val evaluation, the shuffled

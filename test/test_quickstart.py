@@ -132,14 +132,16 @@ def test_budget_sets_the_schedule_from_the_measured_rate_and_max_steps_reproduce
     assert simulate[simulate.index("--train") + 1] == str(quickstart.DEFAULT_TRAIN_COMMANDS)
     at = simulate.index("--commands-per-keyframe")
     assert simulate[at + 1:at + 3] == [str(v) for v in quickstart.DEFAULT_COMMANDS_PER_KEYFRAME]
-    commands.clear(), envs.clear()
+    commands.clear()
+    envs.clear()
     assert quickstart.main(["--out", str(tmp_path / "b"), "--max-steps", "77", "--train-commands", "500",
                             "--commands-per-keyframe", "3", "7"]) == 0
     assert "train.steps=77" in next(c for c in commands if "training.train" in c)
     simulate = next(c for c in commands if "training.sim" in c)
     assert simulate[simulate.index("--train") + 1] == "500"
     assert simulate[simulate.index("--commands-per-keyframe") + 1:][:2] == ["3", "7"]
-    commands.clear(), envs.clear()
+    commands.clear()
+    envs.clear()
     assert quickstart.main(["--out", str(tmp_path / "c"), "--max-steps", "5", "--processes", "1"]) == 0
     train = next(c for c in commands if "training.train" in c)
     assert train[:3] == [sys.executable, "-m", "training.train"] and envs[commands.index(train)] is None

@@ -310,7 +310,7 @@ def train(args) -> dict:
         best_step = state.get("best_step")
         counted = {k: float(v) for k, v in state.get("counted", {}).items()}
         log.info("resumed from %s at step %d", out / "last", step)
-    if info.enabled:  # part of the recipe (a step is batch_size x world samples): training.report tells runs apart by it
+    if info.enabled:  # part of the recipe (a step is batch_size x world samples): training.report tells runs apart
         config.setdefault("provenance", {})["world_size"] = info.world_size
     ddp_model = torch.nn.parallel.DistributedDataParallel(model) if info.enabled else model
     metrics = MetricsLog(out / "metrics.jsonl", info.is_main)

@@ -5,8 +5,8 @@
 # evaluations (a 2-core host on a slow day, matmul 27-67 GFLOP/s: 1.6-3.0 steps/s, 2-3.5 hours).
 # There, held out 68.3 / 51.6 BEV AP@A / @B against the main job's 46.0 (README). On two processes (OMP_NUM_THREADS=1
 # torchrun --standalone --nproc_per_node=2 -m training.train ...: 2 keyframes per step, twice the keyframes) 100 min
-# on a slower day of that host, held out 71.8 / 57.0, +3.5 ± 0.9 paired, every tag >= 50. Meant for twice the main job's
-# scenes: python -m training.sim --out D --seed 0 --train 32000 --commands-per-keyframe 6 12. Resumable:
+# on a slower day of that host, held out 71.8 / 57.0, +3.5 ± 0.9 paired, every tag >= 50. Meant for twice the main
+# job's scenes: python -m training.sim --out D --seed 0 --train 32000 --commands-per-keyframe 6 12. Resumable:
 # python -m training.train ... --resume continues from RUN/last/ (saved every 500 steps). RUN/model is the last
 # step; nothing is selected on val.
 _base_: mssg_paint_sim.yaml

@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
-# The colour analysis ("Colour and the camera branch" in the README) on the embedded default, after
-# scripts/reproduce_comparison.sh (it reuses OUT's mssg_sim, mssg_img_sim, mssg_pre_img_sim, det_img_sim and the
-# held-out dataroot OUT/heldout):
+# The colour analysis ("Colour and the camera branch" in the README: the paper's recipe, mssg_sim and mssg_img_sim,
+# on their own schedules), after scripts/reproduce_comparison.sh (it reuses that script's held-out dataroot
+# OUT/heldout; its own runs go to OUT/colour):
 #   bash scripts/reproduce_colour.sh          # D=runs/quickstart/sim OUT=runs/comparison
-# Trains the variants of mssg_img_sim.yaml (resumable), evaluates each on val and on the held-out dataroot with
-# its predictions, and writes OUT/colour.md: the AP table with the paired differences against MSSG and the `color`
-# tag (mssg_img_sim and its train.seed=1 run form one row, mean ± std), the split of the colour commands by whether
-# their first colour word names the target, and where the predictions land. Prints steps, CPU time and steps/s.
+# Trains mssg_sim, mssg_img_sim, detector_img_sim and the variants of mssg_img_sim.yaml (resumable), evaluates each
+# on the held-out dataroot with its predictions, and writes OUT/colour.md: the AP table with the paired differences
+# against MSSG and the `color` tag (mssg_img_sim and its train.seed=1 run form one row, mean ± std), the split of
+# the colour commands by whether their first colour word names the target, and where the predictions land. Prints
+# steps, CPU time and steps/s.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -14,10 +15,15 @@ D="${D:-runs/quickstart/sim}"
 OUT="${OUT:-runs/comparison}"
 PY="${PY:-.venv/bin/python}"
 export HF_HUB_OFFLINE=1
+HELDOUT="$OUT/heldout"
+[ -e "$HELDOUT/talk2car/val_commands.json" ] || { echo "error: $HELDOUT is missing: run" \
+  "bash scripts/reproduce_comparison.sh first" >&2; exit 2; }
+OUT="$OUT/colour"
 source scripts/lib.sh
-for need in "$OUT/mssg_sim/done" "$OUT/mssg_img_sim/done" "$OUT/det_img_sim/model" "$OUT/heldout/talk2car/val_commands.json"; do
-  [ -e "$need" ] || { echo "error: $need is missing: run bash scripts/reproduce_comparison.sh first" >&2; exit 2; }
-done
+mkdir -p "$OUT"
+train mssg_sim mssg_sim.yaml
+train mssg_img_sim mssg_img_sim.yaml
+train det_img_sim detector_img_sim.yaml
 
 PAPER_BRANCH=(--set model.image_lifting.rgb=false --set model.attributes=null)   # the paper's camera branch alone
 train colour_img_seed1 mssg_img_sim.yaml --set train.seed=1                        # a second training seed
@@ -29,20 +35,19 @@ train colour_paper_branch_det_image mssg_img_sim.yaml "${PAPER_BRANCH[@]}" \
 RUNS=(mssg_sim mssg_img_sim colour_img_seed1 colour_img_no_pixels colour_paper_branch colour_paper_branch_lr3
       colour_paper_branch_det_image)
 for run in "${RUNS[@]}"; do
-  evaluate_val "$run"
-  evaluate_heldout "$run" "$OUT/heldout"
+  evaluate "$run" heldout "$HELDOUT"
 done
 {
   "$PY" -m training.report --runs "${RUNS[@]/#/$OUT/}" --eval val.json heldout.json --tag color
   echo
   echo "## The colour commands of the held-out dataroot, by what their first colour word names"
   echo
-  "$PY" -m training.report colours --dataroot "$OUT/heldout" --eval heldout.json \
+  "$PY" -m training.report colours --dataroot "$HELDOUT" --eval heldout.json \
     --runs "$OUT/mssg_sim" "$OUT/mssg_img_sim" "$OUT/colour_img_seed1"
   echo
   echo "## Where the prediction lands (held-out colour commands)"
   echo
-  "$PY" -m training.report landing --dataroot "$OUT/heldout" --predictions heldout_predictions.json --tag color \
+  "$PY" -m training.report landing --dataroot "$HELDOUT" --predictions heldout_predictions.json --tag color \
     --runs "$OUT/mssg_sim" "$OUT/colour_paper_branch" "$OUT/mssg_img_sim"
 } > "$OUT/colour.md"
 cat "$OUT/colour.md"

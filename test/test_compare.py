@@ -36,6 +36,7 @@ def test_method_names_follow_the_config():
     assert method_name({"model": {}, "provenance": image_only, "data": {"load_image": True}}) == "MSSG+Img"
     point_too = {"init_from": "d", "init_only": ["image_branch", "point_encoder"]}
     assert method_name({"model": {}, "provenance": point_too, "data": {"load_image": True}}) == "MSSG+Pre+Img"
+    assert method_name({"model": {}, "data": {"paint_points": True}}) == "MSSG+Paint"
     assert method_name({"model": {"type": "detector"}}) is None
 
 

@@ -6,7 +6,8 @@
 Each RUN is a ``training.train`` output folder. Its row is named from its config (``RUN/config.json``):
 ``model.type`` gbd -> GBD-GRU / GBD-BERT by text encoder; mssg -> MSSG, + "+Pre" when it was trained
 ``--init-from`` a checkpoint (``provenance.init_from``; not with ``--init-only image_branch``, a pre-trained
-image encoder alone), + "+Img" with images (``data.load_image``).
+image encoder alone), + "+Img" with images (``data.load_image``), + "+Paint" with the camera's colour painted on
+the points (``data.paint_points``, the main job's camera use).
 The APs are the last val ``eval`` record of ``RUN/metrics.jsonl`` (the final val evaluation), or
 ``RUN/eval.json`` (a ``training.evaluate --json`` result) when the run has no eval record, or
 ``RUN/NAME`` with ``--eval NAME`` (e.g. every run evaluated on a held-out dataroot). ``--tag color``
@@ -30,7 +31,7 @@ from pathlib import Path
 
 log = logging.getLogger("training.compare")
 
-ROW_ORDER = ("GBD-GRU", "GBD-BERT", "MSSG", "MSSG+Img", "MSSG+Pre", "MSSG+Pre+Img")
+ROW_ORDER = ("GBD-GRU", "GBD-BERT", "MSSG", "MSSG+Img", "MSSG+Pre", "MSSG+Pre+Img", "MSSG+Paint", "MSSG+Pre+Paint")
 
 
 def method_name(config: dict) -> str | None:
@@ -50,6 +51,8 @@ def method_name(config: dict) -> str | None:
         name += "+Pre"
     if config.get("data", {}).get("load_image"):
         name += "+Img"
+    if config.get("data", {}).get("paint_points"):
+        name += "+Paint"
     return name
 
 

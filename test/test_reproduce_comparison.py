@@ -1,0 +1,131 @@
+"""scripts/reproduce_comparison.sh's plan, run against a recording stand-in for python (PY=...): every run trains the
+main job's schedule (steps and processes from its schedule.json), the main job's own run is a row without being
+trained twice, a killed run resumes, and a rerun of a finished comparison trains nothing.
+
+The stand-in writes the files each tool would write (empty JSON objects, a model folder) and logs its arguments;
+``python -c`` snippets run on the real interpreter, so the script's own schedule and config checks are exercised.
+"""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scripts" / "reproduce_comparison.sh"
+
+FAKE_PYTHON = r'''#!{python}
+import json, os, subprocess, sys
+from pathlib import Path
+argv = sys.argv[1:]
+if argv[:1] == ["-c"]:
+    sys.exit(subprocess.call([{python!r}, *argv]))
+with open(os.environ["FAKE_LOG"], "a") as log:
+    log.write(json.dumps({{"argv": argv, "omp": os.environ.get("OMP_NUM_THREADS")}}) + "\n")
+def arg(flag):
+    return argv[argv.index(flag) + 1] if flag in argv else None
+module = argv[argv.index("-m") + 1] if "-m" in argv else None
+if module == "torch.distributed.run":
+    module = argv[argv.index("-m", argv.index("-m") + 1) + 1]
+if module == "training.train":
+    run = Path(arg("--out"))
+    if os.environ.get("FAKE_KILL") == run.name:
+        (run / "last").mkdir(parents=True, exist_ok=True)
+        (run / "last" / "model.safetensors").write_text("")
+        sys.exit(1)
+    (run / "model").mkdir(parents=True, exist_ok=True)
+    (run / "config.json").write_text(json.dumps({{"name": Path(arg("--config")).stem, "train": {{}}}}))
+    (run / "val.json").write_text("{{}}")
+elif module == "training.sim":
+    (Path(arg("--out")) / "talk2car").mkdir(parents=True, exist_ok=True)
+    (Path(arg("--out")) / "talk2car" / "val_commands.json").write_text("{{}}")
+elif module == "training.sweep":
+    Path(arg("--out")).mkdir(parents=True, exist_ok=True)
+else:
+    for flag in ("--out", "--json", "--per-command-out", "--predictions-out"):
+        if arg(flag):
+            Path(arg(flag)).parent.mkdir(parents=True, exist_ok=True)
+            Path(arg(flag)).write_text("{{}}")
+'''
+
+
+def _setup(tmp_path: Path, steps: int = 17, processes: int = 2, main_steps: int | None = None):
+    fake = tmp_path / "fakepy"
+    fake.write_text(FAKE_PYTHON.format(python=sys.executable))
+    fake.chmod(0o755)
+    main = tmp_path / "quickstart"
+    (main / "sim").mkdir(parents=True)
+    (main / "schedule.json").write_text(json.dumps({"steps": steps, "processes": processes}))
+    (main / "mssg").mkdir()
+    (main / "mssg" / "config.json").write_text(json.dumps(
+        {"name": "mssg_paint_sim", "train": {"steps": steps if main_steps is None else main_steps}}))
+    (main / "mssg" / "done").write_text("")
+    env = {**os.environ, "PY": str(fake), "MAIN": str(main), "D": str(main / "sim"), "OUT": str(tmp_path / "out"),
+           "FAKE_LOG": str(tmp_path / "log.jsonl"), "OMP_NUM_THREADS": "4", "SEEDS": "1", "LONG": "0"}
+    return env
+
+
+def _run(env: dict, **extra) -> list[dict]:
+    log = Path(env["FAKE_LOG"])
+    log.unlink(missing_ok=True)
+    done = subprocess.run(["bash", str(SCRIPT)], env={**env, **extra}, cwd=ROOT, capture_output=True, text=True)
+    calls = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+    return done, calls
+
+
+def _trained(calls):
+    """run folder name -> its training call"""
+    return {c["argv"][c["argv"].index("--out") + 1].rsplit("/", 1)[-1]: c
+            for c in calls if "training.train" in c["argv"]}
+
+
+def test_every_run_trains_the_main_jobs_schedule_on_its_processes(tmp_path):
+    done, calls = _run(_setup(tmp_path))
+    assert done.returncode == 0, done.stderr[-2000:]
+    trained = _trained(calls)
+    assert {"det_sim", "det_img_light", "mssg_late_sim", "mssg_late_pre", "mssg_late_img_sim", "mssg_late_pre_img",
+            "gbd_gru_sim", "gbd_bert_sim", "mssg_sim", "gbd_gru_sim_s1", "mssg_late_sim_s1", "mssg_late_img_sim_s1",
+            "mssg_late_pre_img_s1", "det_sim_noaug", "det_img_light_noaug"} == set(trained)
+    for name, call in trained.items():
+        argv = call["argv"]
+        assert argv[:4] == ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2"], name
+        assert call["omp"] == "2", name                                       # 4 threads shared by 2 processes
+        assert "train.steps=17" in argv, name
+    assert "train.seed=1" in trained["mssg_late_sim_s1"]["argv"]
+    pre_img = trained["mssg_late_pre_img"]["argv"]
+    assert pre_img[pre_img.index("--init-from") + 1].endswith("out/det_img_light/model")
+    # the main job's run is the MSSG+Paint row: linked, evaluated on both held-out sets, not trained again
+    paint = tmp_path / "out" / "mssg_paint_sim"
+    assert paint.is_symlink() and paint.resolve() == (tmp_path / "quickstart" / "mssg").resolve()
+    for name in ("heldout.json", "heldout_words_per_command.json", "heldout_predictions.json"):
+        assert (paint / name).is_file() and (tmp_path / "out" / "mssg_late_sim" / name).is_file()
+    report = [c["argv"] for c in calls if "training.report" in c["argv"] and "--baseline" in c["argv"]]
+    assert report and report[0][report[0].index("--baseline") + 1] == "MSSG (mssg_late_sim)"
+
+
+def test_a_rerun_resumes_the_killed_run_and_trains_nothing_finished(tmp_path):
+    env = _setup(tmp_path, processes=1)
+    done, _ = _run(env, FAKE_KILL="mssg_late_img_sim")
+    assert done.returncode != 0
+    done, calls = _run(env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    trained = _trained(calls)
+    assert "det_sim" not in trained and "mssg_late_sim" not in trained      # finished before the kill
+    argv = trained["mssg_late_img_sim"]["argv"]
+    assert argv[:2] == ["-m", "training.train"] and "--resume" in argv      # one process: no torchrun
+    done, calls = _run(env)
+    assert done.returncode == 0 and not _trained(calls)
+
+
+def test_a_main_job_of_another_schedule_is_trained_as_its_own_row(tmp_path):
+    done, calls = _run(_setup(tmp_path, main_steps=5))
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "train.steps=17" in _trained(calls)["mssg_paint_sim"]["argv"]
+    assert not (tmp_path / "out" / "mssg_paint_sim").is_symlink()
+
+
+def test_without_a_main_job_it_says_what_to_run(tmp_path):
+    env = _setup(tmp_path)
+    (Path(env["MAIN"]) / "schedule.json").unlink()
+    done, calls = _run(env)
+    assert done.returncode == 2 and "run bash scripts/quickstart.sh" in done.stderr and not calls

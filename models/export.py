@@ -26,6 +26,8 @@ What runs where (the exported backends, ``models.backends``):
   with ``painted_cells`` (N,) int64 (its flat cell on the head's grid, ``h * w`` outside it), from numpy
   (``models.backends.PaintedCells``); N (every point of the cloud) is dynamic. Inside the graph: the colour
   map (point net, ScatterElements max to the cells, max-pool) and the attribute score added to the heatmap.
+  With ``model.spatial_prior`` the command's prior over the cells (from the tokens) is added to the heatmap in the
+  graph.
   With ``model.rerank`` the candidate re-ranking runs last in the graph (TopK of the peaks, gather, the small
   transformer, ScatterElements back), on the tokens too.
 - **Decoding** (torch, ``CenterGridCoder.decode_grounding``), after the graph and shared with the torch
@@ -67,10 +69,11 @@ HEAD_OUTPUTS = ("heatmap", "offset", "z", "size", "rot")
 
 def frame_word_inputs(config: dict) -> tuple:
     """The frame graph's token inputs for ``config``: FRAME_WORD_INPUTS with word attention, attribute grounding (its
-    text head attention-pools the tokens) or candidate re-ranking (it attends to them), else none."""
+    text head attention-pools the tokens), the spatial prior (it does too) or candidate re-ranking (it attends to them),
+    else none."""
     model = config.get("model") or {}
     needs_words = ((model.get("fusion") or {}).get("word_attention") or model.get("attributes") is not None
-                   or model.get("rerank") is not None)
+                   or model.get("rerank") is not None or model.get("spatial_prior") is not None)
     return FRAME_WORD_INPUTS if needs_words else ()
 
 
@@ -156,6 +159,8 @@ def _graph_modules():
     import torch
     from torch import nn
 
+    from models.text_encoders import POOLINGS
+
     class TextGraph(nn.Module):
         """(input_ids, attention_mask) -> (pooled, tokens, mask): the BERT text encoder's ``encode`` on ids."""
 
@@ -165,7 +170,8 @@ def _graph_modules():
 
         def forward(self, input_ids, attention_mask):
             hidden = self.encoder.bert(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state
-            return hidden[:, 0], hidden, attention_mask.bool()
+            mask = attention_mask.bool()
+            return POOLINGS[self.encoder.pooling](hidden, mask), hidden, mask
 
     class WindowAttentionGraph(nn.Module):
         """``models.wsa.WindowAttention`` on a fixed grid, written for the engines: the padding mask is a constant
@@ -226,6 +232,7 @@ def _graph_modules():
                 self.wsa.blocks.append(clone)
             self.attributes = model.attributes  # None, or attribute grounding on painted points (exportable())
             self.rerank = getattr(model, "rerank", None)
+            self.spatial_prior = getattr(model, "spatial_prior", None)
             self.ny, self.nx = encoder.bev_shape
             self.register_buffer("range_min", voxelizer.range_min.clone(), persistent=False)
             self.register_buffer("voxel", voxelizer.voxel.clone(), persistent=False)
@@ -271,6 +278,9 @@ def _graph_modules():
                 cloud_index = torch.zeros_like(text_mask[:, 0], dtype=torch.long)
                 score = self.attributes(colour, text_tokens, text_mask, cloud_index)["attr_score"]
                 maps["heatmap"] = maps["heatmap"] + score.to(maps["heatmap"].dtype)
+            if self.spatial_prior is not None:  # the command's prior over the grid's cells, as MSSG.forward
+                maps["heatmap"] = maps["heatmap"] + self.spatial_prior(text_tokens, text_mask,
+                                                                       maps["heatmap"].shape[2:])
             if self.rerank is not None:
                 maps["heatmap"] = self.rerank(maps["heatmap"], fused, text_tokens, text_mask)
             return tuple(maps[name] for name in HEAD_OUTPUTS)

@@ -23,6 +23,9 @@ BEV map (or the painted points' colour map) and the command's token features als
 score ("red" against the cell's colour), added to the heatmap logit; ``loss`` then gets the commands' attribute
 labels.
 
+With a ``model.spatial_prior`` section (``models.spatial_prior``) the command's token features mix learned
+functions of each cell's position into a logit bonus: "on the left", "far away" as a prior over the grid.
+
 With a ``model.rerank`` section (``models.rerank``) the heatmap's peak cells are re-scored by a small transformer
 that compares them with each other and reads the command's tokens: the head alone is local.
 
@@ -50,6 +53,7 @@ from models.image_lifting import ImageBEVBranch, build_image_branch
 from models.inputs import grounding_inputs, per_command
 from models.registry import call_with_config
 from models.rerank import CandidateReranker, build_rerank
+from models.spatial_prior import TextSpatialPrior, build_spatial_prior
 from models.text_encoders import TextFeatures, build_text_encoder
 from models.trunk import build_bev_trunk
 from models.wsa import build_wsa
@@ -59,7 +63,8 @@ class MSSG(nn.Module):
     def __init__(self, point_encoder: nn.Module, bev_backbone: nn.Module, text_encoder: nn.Module, fusion: nn.Module,
                  wsa: nn.Module, head: nn.Module, coder: CenterGridCoder, criterion: Optional[nn.Module] = None,
                  image_branch: Optional[ImageBEVBranch] = None, attributes: Optional[AttributeGrounding] = None,
-                 aux_detection: Optional[AuxDetection] = None, rerank: Optional[CandidateReranker] = None):
+                 aux_detection: Optional[AuxDetection] = None, rerank: Optional[CandidateReranker] = None,
+                 spatial_prior: Optional[TextSpatialPrior] = None):
         super().__init__()
         self.point_encoder = point_encoder
         self.bev_backbone = bev_backbone
@@ -72,6 +77,7 @@ class MSSG(nn.Module):
         self.attributes = attributes
         self.aux_detection = aux_detection
         self.rerank = rerank
+        self.spatial_prior = spatial_prior
         self.criterion = criterion
 
     @property
@@ -117,6 +123,9 @@ class MSSG(nn.Module):
             attributes = self.attributes(colour, text.tokens, text.mask, cloud_index)
             outputs["heatmap"] = outputs["heatmap"] + attributes.pop("attr_score").to(outputs["heatmap"].dtype)
             outputs.update(attributes)
+        if self.spatial_prior is not None:
+            outputs["heatmap"] = outputs["heatmap"] + self.spatial_prior(text.tokens, text.mask,
+                                                                             outputs["heatmap"].shape[2:])
         if self.rerank is not None:
             outputs["heatmap"] = self.rerank(outputs["heatmap"], fused, text.tokens, text.mask)
         outputs.update(aux)
@@ -179,5 +188,7 @@ def build_mssg(model_cfg: dict, tokenizer, bert: Optional[nn.Module] = None,
                                          model_cfg.get("head", {}), **model_cfg["aux_detection"])
     rerank = build_rerank(model_cfg.get("rerank"), fusion.out_channels, text_encoder.out_channels,
                           (coder.origin, coder.cell_size))
+    spatial_prior = build_spatial_prior(model_cfg.get("spatial_prior"), text_encoder.out_channels,
+                                        (coder.origin, coder.cell_size))
     return MSSG(point_encoder, bev_backbone, text_encoder, fusion, wsa, head, coder, criterion, image_branch,
-                attributes, aux_detection, rerank)
+                attributes, aux_detection, rerank, spatial_prior)

@@ -121,11 +121,14 @@ def export_dataroot(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def trained(export_dataroot, tmp_path_factory):
-    """(checkpoint dir, config, model) of the tiny mssg_sim (the paper's order, word attention) with candidate
-    re-ranking (model.rerank), so that the graph has it too."""
+    """(checkpoint dir, config, model) of the tiny mssg_sim (the paper's order, word attention) with the spatial prior
+    (model.spatial_prior) and candidate re-ranking (model.rerank), so that the graph has them too."""
     config = tiny_config(export_dataroot)
+    config["model"]["spatial_prior"] = {"basis": 4, "hidden": 8}
     config["model"]["rerank"] = {"candidates": 8, "dim": 16, "heads": 2, "layers": 1}
-    return train_tiny(config, export_dataroot, tmp_path_factory.mktemp("trained") / "model")
+    trained = train_tiny(config, export_dataroot, tmp_path_factory.mktemp("trained") / "model")
+    assert trained[2].spatial_prior.mixture.weight.abs().max() > 0  # trained away from its zero start
+    return trained
 
 
 @pytest.fixture(scope="module")

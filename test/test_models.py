@@ -185,6 +185,19 @@ def test_text_encoder_shapes_and_padding_invariance(kind):
         assert torch.all(text.tokens[0, lengths[0]:] == 0)
 
 
+def test_bert_mean_pooling_is_the_mean_of_the_real_tokens():
+    model = build_model(small_config(text_encoder={"type": "bert", "num_layers": 2, "pooling": "mean"})).eval()
+    commands = ["stop next to the red car", "park behind the white truck on the right side of the road"]
+    with torch.no_grad():
+        text = model.text_encoder.encode(commands)
+        alone = model.text_encoder.encode(commands[:1])
+    n = int(text.mask[0].sum())
+    torch.testing.assert_close(text.pooled[0], text.tokens[0, :n].mean(0))  # [CLS] and [SEP] count, padding not
+    torch.testing.assert_close(alone.pooled[0], text.pooled[0], rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="model.text_encoder.pooling"):
+        build_model(small_config(text_encoder={"type": "bert", "num_layers": 2, "pooling": "max"}))
+
+
 # ------------------------------------------------------------------------------------------------- loss
 
 

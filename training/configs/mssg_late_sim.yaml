@@ -20,6 +20,13 @@ model:
     weight: 1.0
   loss:
     target_sigma: 1.0   # Gaussian confidence target, in cells (0: the paper's one-hot GT cell)
+  # a text-conditioned prior over the grid (models/spatial_prior.py): "on the left", "far" as a logit bonus that the
+  # command's tokens mix from learned functions of each cell's position; at the main job's 3,396 steps of 1 keyframe on
+  # its data, held out (seed 11) 46.0 -> 52.2 BEV AP@A, +6.2 ± 1.1 paired (side commands +23.9, ordinal +13.8), dev
+  # +6.5 ± 1.0, for 1.6 % more CPU per step; null = the paper's heatmap
+  spatial_prior:
+    basis: 16
+    hidden: 32
 train:
   group_by_keyframe: true
   # keyframes per step, each with all its commands (~9 on the main job's data): 1 keyframe, twice the steps of 2 for

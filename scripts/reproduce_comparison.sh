@@ -72,9 +72,11 @@ row gbd_bert_sim gbd_bert_sim.yaml --init-from "$OUT/det_sim/model"
 row mssg_sim mssg_sim.yaml
 if [ ! -e "$OUT/mssg_paint_sim" ] && [ -f "$MAIN/mssg/done" -o -f "$MAIN/mssg/val.json" ] && "$PY" -c '
 import json, sys
-c = json.load(open(sys.argv[1] + "/config.json"))
-sys.exit(not (c["train"].get("steps") == int(sys.argv[2]) and c.get("name") == "mssg_paint_sim"))' "$MAIN/mssg" "$STEPS"
-then
+from training.config import load_config
+run = json.load(open(sys.argv[1] + "/config.json"))
+want = load_config("mssg_paint_sim.yaml", ["train.steps=" + sys.argv[2]])
+sys.exit(not all(run.get(key) == want.get(key) for key in ("name", "model", "train")))' "$MAIN/mssg" "$STEPS"
+then  # the same model and schedule as this row (a main job of an older recipe is not)
   ln -s "$(cd "$MAIN/mssg" && pwd)" "$OUT/mssg_paint_sim"   # the main job's run is this row: not trained twice
   touch "$OUT/mssg_paint_sim/done"
 fi

@@ -11,6 +11,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+from training.config import load_config
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "reproduce_comparison.sh"
 
@@ -49,7 +53,7 @@ else:
 '''
 
 
-def _setup(tmp_path: Path, steps: int = 17, processes: int = 2, main_steps: int | None = None):
+def _setup(tmp_path: Path, steps: int = 17, processes: int = 2, main_steps: int | None = None, older_recipe=False):
     fake = tmp_path / "fakepy"
     fake.write_text(FAKE_PYTHON.format(python=sys.executable))
     fake.chmod(0o755)
@@ -57,8 +61,10 @@ def _setup(tmp_path: Path, steps: int = 17, processes: int = 2, main_steps: int 
     (main / "sim").mkdir(parents=True)
     (main / "schedule.json").write_text(json.dumps({"steps": steps, "processes": processes}))
     (main / "mssg").mkdir()
-    (main / "mssg" / "config.json").write_text(json.dumps(
-        {"name": "mssg_paint_sim", "train": {"steps": steps if main_steps is None else main_steps}}))
+    main_config = load_config("mssg_paint_sim.yaml", [f"train.steps={steps if main_steps is None else main_steps}"])
+    if older_recipe:
+        main_config["model"].pop("spatial_prior")
+    (main / "mssg" / "config.json").write_text(json.dumps(main_config))
     (main / "mssg" / "done").write_text("")
     env = {**os.environ, "PY": str(fake), "MAIN": str(main), "D": str(main / "sim"), "OUT": str(tmp_path / "out"),
            "FAKE_LOG": str(tmp_path / "log.jsonl"), "OMP_NUM_THREADS": "4", "SEEDS": "1", "LONG": "0"}
@@ -117,8 +123,9 @@ def test_a_rerun_resumes_the_killed_run_and_trains_nothing_finished(tmp_path):
     assert done.returncode == 0 and not _trained(calls)
 
 
-def test_a_main_job_of_another_schedule_is_trained_as_its_own_row(tmp_path):
-    done, calls = _run(_setup(tmp_path, main_steps=5))
+@pytest.mark.parametrize("other", ["schedule", "recipe"])
+def test_a_main_job_of_another_schedule_or_recipe_is_trained_as_its_own_row(tmp_path, other):
+    done, calls = _run(_setup(tmp_path, main_steps=5) if other == "schedule" else _setup(tmp_path, older_recipe=True))
     assert done.returncode == 0, done.stderr[-2000:]
     assert "train.steps=17" in _trained(calls)["mssg_paint_sim"]["argv"]
     assert not (tmp_path / "out" / "mssg_paint_sim").is_symlink()

@@ -8,7 +8,7 @@
 #   GBD-GRU, GBD-BERT        gbd_{gru,bert}_sim from det_sim: the two-stage baselines (detector proposals + matching)
 #   MSSG (mssg_sim)          the paper's recipe (its fusion and target, one command per sample): the ablation row
 #   MSSG (mssg_late_sim)     this project's MSSG: late fusion, grouped keyframes, aux detection head, word attention,
-#                            Gaussian target; the baseline of the paired differences
+#                            Gaussian target, spatial prior; the baseline of the paired differences
 #   MSSG+Img                 mssg_late_img_sim: + the light camera branch and attribute grounding
 #   MSSG+Pre, MSSG+Pre+Img   the same two from det_sim / det_img_light (detection pre-training, the paper's +Pre)
 #   MSSG+Paint               mssg_paint_sim, the main job: its own run MAIN/mssg when it trained STEPS on D

@@ -51,11 +51,15 @@ HELDOUT="$OUT/heldout"
 [ -f "$OUT/heldout_words.json" ] || "$PY" -m training.sim.reword --dataroot "$HELDOUT" --split val \
   --out "$OUT/heldout_words.json"
 
+evaluate_held_out() {  # evaluate_held_out NAME: the held-out dataroot in the training words and in the held-out ones
+  evaluate "$1" heldout "$HELDOUT"
+  evaluate "$1" heldout_words "$HELDOUT" "$OUT/heldout_words.json"
+}
+
 row() {  # row NAME CONFIG [args...]: train on the main job's schedule, then the two held-out evaluations
   local name=$1; shift
   train "$name" "$@" --set train.steps="$STEPS"
-  evaluate "$name" heldout "$HELDOUT"
-  evaluate "$name" heldout_words "$HELDOUT" "$OUT/heldout_words.json"
+  evaluate_held_out "$name"
 }
 
 # The detectors every GBD and +Pre run starts from (Table 4's augmented rows)
@@ -129,8 +133,7 @@ if [ "${LONG:-1}" = 1 ]; then
   [ -f "$LSIM/talk2car/val_commands.json" ] || "$PY" -m training.sim --out "$LSIM" --seed 0 --train 32000 \
     --commands-per-keyframe 6 12 -q
   D="$LSIM" train mssg_sim_long mssg_sim_long.yaml
-  evaluate mssg_sim_long heldout "$HELDOUT"
-  evaluate mssg_sim_long heldout_words "$HELDOUT" "$OUT/heldout_words.json"
+  evaluate_held_out mssg_sim_long
   RUNS+=("$OUT/mssg_sim_long")
 fi
 

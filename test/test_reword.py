@@ -6,7 +6,8 @@ import pytest
 
 from training.sim.commands import Program
 from training.sim.reword import main, reword
-from training.sim.wording import GRAMMARS, HELDOUT, PARAPHRASE, TRAIN, TRAINING_GRAMMARS, noun_phrase, typo, word
+from training.sim.wording import (GRAMMARS, GROUP, HELDOUT, PARAPHRASE, TRAIN, TRAINING_GRAMMARS, noun_phrase, typo,
+                                  word)
 
 
 def _phrases(grammar):
@@ -79,3 +80,34 @@ def test_reword_cli_keeps_tokens_and_targets(sim_dataroot, tmp_path):
     assert main(["--dataroot", str(tmp_path), "--out", str(tmp_path / "x.json")]) == 2  # not a simulated dataroot
     with pytest.raises(ValueError, match="no program in the sidecar"):
         reword({"commands": [{"command_token": "nope", "command": "x"}]}, {})
+
+
+def test_parts_split_every_slot_of_a_grammar_once():
+    from dataclasses import fields
+
+    from training.sim.wording import PARTS, with_parts
+
+    slots = [slot for part in PARTS.values() for slot in part]
+    assert sorted(slots) == sorted(f.name for f in fields(TRAIN))  # each slot in exactly one part
+    nouns = with_parts(TRAIN, HELDOUT, ["nouns"])
+    assert nouns.nouns == HELDOUT.nouns and nouns.templates == TRAIN.templates and nouns.sides == TRAIN.sides
+    frame = with_parts(TRAIN, HELDOUT, ["frame"])
+    assert frame.templates == HELDOUT.templates and frame.nouns == TRAIN.nouns and not frame.ordinal_after
+    assert with_parts(TRAIN, HELDOUT, list(PARTS)) == HELDOUT
+    with pytest.raises(ValueError, match="unknown wording parts"):
+        with_parts(TRAIN, HELDOUT, ["verbs"])
+
+
+def test_reword_parts_change_only_their_words(sim_dataroot, tmp_path):
+    out = tmp_path / "nouns.json"
+    assert main(["--dataroot", str(sim_dataroot), "--parts", "nouns", "--out", str(out)]) == 0
+    programs = json.loads((sim_dataroot / "sim" / "meta.json").read_text())["commands"]
+    rows = json.loads(out.read_text())["commands"]
+    training_nouns = {n for names in TRAIN.nouns.values() for n in names} - {"vehicle"}  # "motor vehicle" has it
+    for row in rows:
+        text = row["command"].lower()
+        noun = Program.from_dict(programs[row["command_token"]]["program"]).noun
+        assert any(n in text for n in HELDOUT.nouns[noun]), text
+        assert any(t.split("{np}")[0] in text for t in TRAIN.templates[GROUP[noun]]), text  # the frame stays
+    only_training = {n for n in training_nouns if not any(n in h for names in HELDOUT.nouns.values() for h in names)}
+    assert not any(f" {n} " in f" {r['command'].lower()} " for r in rows for n in only_training)

@@ -7,6 +7,8 @@ synonyms and word order that training never sees). Tokens, targets, boxes and ta
     python -m training.evaluate --checkpoint RUN/model --dataroot D --split val --commands F.json
 
 scores the same model on the same targets in words it has not seen, beside its score on the original wording.
+``--parts nouns`` (or ``modifiers``, ``frame``; ``training.sim.wording.PARTS``) takes only those slots from the
+other grammar and the rest from the training grammar, so the AP lost to each part can be told apart.
 """
 from __future__ import annotations
 
@@ -20,16 +22,18 @@ from pathlib import Path
 import numpy as np
 
 from training.sim.commands import Program
-from training.sim.wording import GRAMMARS, word
+from training.sim.wording import GRAMMARS, PARTS, TRAIN, with_parts, word
 
 log = logging.getLogger("training.sim.reword")
 
 
-def reword(commands: dict, programs: dict, grammar: str = "heldout", seed: int = 0) -> dict:
+def reword(commands: dict, programs: dict, grammar: str = "heldout", seed: int = 0, parts=None) -> dict:
     """A copy of a Talk2Car command file (``{"commands": [...], ...}``) with every ``command`` text re-worded from
-    its program (``programs``: command token -> ``{"program": Program.to_dict()}``, the sidecar's ``commands``)."""
+    its program (``programs``: command token -> ``{"program": Program.to_dict()}``, the sidecar's ``commands``);
+    ``parts``: only these slots from ``grammar``, the others from the training grammar (None: all of them)."""
     if grammar not in GRAMMARS:
         raise ValueError(f"unknown grammar {grammar!r}; known: {sorted(GRAMMARS)}")
+    wording = GRAMMARS[grammar] if parts is None else with_parts(TRAIN, GRAMMARS[grammar], parts)
     rows = commands.get("commands") if isinstance(commands, dict) else None
     if not isinstance(rows, list):
         raise ValueError("not a Talk2Car command file: no 'commands' list")
@@ -40,7 +44,7 @@ def reword(commands: dict, programs: dict, grammar: str = "heldout", seed: int =
     rng = np.random.default_rng(seed)
     out = copy.deepcopy(commands)
     for row in out["commands"]:
-        row["command"] = word(Program.from_dict(programs[row["command_token"]]["program"]), rng, GRAMMARS[grammar])
+        row["command"] = word(Program.from_dict(programs[row["command_token"]]["program"]), rng, wording)
     return out
 
 
@@ -50,6 +54,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--dataroot", required=True, type=Path, help="a dataroot written by python -m training.sim")
     p.add_argument("--split", default="val", help="command split: DATAROOT/talk2car/SPLIT_commands.json")
     p.add_argument("--grammar", default="heldout", choices=sorted(GRAMMARS), help="the wording to use")
+    p.add_argument("--parts", nargs="+", choices=list(PARTS), default=None,
+                   help="take only these parts of the wording from --grammar, the rest from the training grammar "
+                        "(nouns: the object's names; modifiers: side, distance, ordinal, size, colour and relation "
+                        "phrases and their order; frame: the action templates and filler); default: all")
     p.add_argument("--seed", type=int, default=0, help="seed of the word choices")
     p.add_argument("--out", required=True, type=Path, help="command file to write (Talk2Car format)")
     return p.parse_args(argv)
@@ -64,10 +72,11 @@ def _main(argv=None) -> int:
         if not path.is_file():
             raise FileNotFoundError(f"{path} not found: --dataroot must be a simulated dataroot")
     out = reword(json.loads(source.read_text()), json.loads(sidecar.read_text())["commands"], args.grammar,
-                 args.seed)
+                 args.seed, args.parts)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1))
-    log.info("wrote %s: %d commands of %s in the %s wording", args.out, len(out["commands"]), source, args.grammar)
+    what = args.grammar if args.parts is None else f"{args.grammar} ({' '.join(args.parts)}; the rest train)"
+    log.info("wrote %s: %d commands of %s in the %s wording", args.out, len(out["commands"]), source, what)
     return 0
 
 

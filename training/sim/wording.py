@@ -10,7 +10,7 @@ targets do not (issue 14's held-out wording bar). ``PARAPHRASE`` is a second tra
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Optional
 
 import numpy as np
@@ -254,8 +254,24 @@ PARAPHRASE = Grammar(
     typo_prob=0.02,
 )
 GRAMMARS = {"train": TRAIN, "paraphrase": PARAPHRASE, "heldout": HELDOUT}
+# The slots of a grammar in three parts, to see which part of a new wording costs accuracy (``reword --parts``):
+# the object's name, the phrases that pick it out among others, and the sentence around the noun phrase.
+PARTS = {
+    "nouns": ("nouns",),
+    "modifiers": ("sides", "far", "ordinals", "sizes", "sizes_people", "relations", "clothing", "vehicle_colour",
+                  "ordinal_after", "shuffle_after"),
+    "frame": ("templates", "request_prefixes", "prefixes", "suffixes", "not_imperative", "typo_prob"),
+}
 TRAINING_GRAMMARS = ("train", "paraphrase")   # HELDOUT is for evaluation only
 DEFAULT_WORDING = ("train",)                  # the simulator's wording unless told otherwise (val's always)
+
+
+def with_parts(base: Grammar, other: Grammar, parts) -> Grammar:
+    """``base`` with the slots of ``parts`` (names in :data:`PARTS`) taken from ``other``."""
+    unknown = [p for p in parts if p not in PARTS]
+    if unknown:
+        raise ValueError(f"unknown wording parts {unknown}; known: {list(PARTS)}")
+    return replace(base, **{slot: getattr(other, slot) for part in parts for slot in PARTS[part]})
 
 
 def noun_phrase(p, rng: np.random.Generator, grammar: Grammar = TRAIN, determiner: Optional[str] = None) -> str:

@@ -5,7 +5,11 @@ _base_: mssg_late_sim.yaml
 data:
   paint_points: true
 model:
-  attributes:           # weak labels: each command's first colour word (no annotation needed)
+  attributes:           # weak labels from the command's words (no annotation needed)
     words: [white, black, silver, "grey|gray", red, blue, green, yellow, orange, brown]
+    # the first colour word unless a relation word comes before it ("behind the red bus" names the anchor's colour):
+    # at the main job's 3,396 steps of 1 keyframe on its data, held out (seed 11) 52.2 -> 55.0 BEV AP@A, +2.7 ± 0.9
+    # paired (colour +7.9, relation +6.0), dev +2.0 ± 1.0, held-out words -2.0 ± 1.0; "first": every first colour word
+    label_rule: before_relation
     painted_columns: [5, 6, 7]   # r, g, b after x, y, z, intensity, ring
     painted_pool: 3              # each cell also sees its 8 neighbours' colours (a car's sides around its centre)

@@ -103,11 +103,12 @@ def test_reword_parts_change_only_their_words(sim_dataroot, tmp_path):
     assert main(["--dataroot", str(sim_dataroot), "--parts", "nouns", "--out", str(out)]) == 0
     programs = json.loads((sim_dataroot / "sim" / "meta.json").read_text())["commands"]
     rows = json.loads(out.read_text())["commands"]
-    training_nouns = {n for names in TRAIN.nouns.values() for n in names} - {"vehicle"}  # "motor vehicle" has it
+    training_nouns = {n for names in TRAIN.nouns.values() for n in names}
     for row in rows:
         text = row["command"].lower()
         noun = Program.from_dict(programs[row["command_token"]]["program"]).noun
         assert any(n in text for n in HELDOUT.nouns[noun]), text
         assert any(t.split("{np}")[0] in text for t in TRAIN.templates[GROUP[noun]]), text  # the frame stays
+    # a training noun inside a held-out one ("vehicle" in "motor vehicle") may appear
     only_training = {n for n in training_nouns if not any(n in h for names in HELDOUT.nouns.values() for h in names)}
     assert not any(f" {n} " in f" {r['command'].lower()} " for r in rows for n in only_training)

@@ -3,11 +3,11 @@
 # on their own schedules), after scripts/reproduce_comparison.sh (it reuses that script's held-out dataroot
 # OUT/heldout; its own runs go to OUT/colour):
 #   bash scripts/reproduce_colour.sh          # D=runs/quickstart/sim OUT=runs/comparison
-# Trains mssg_sim, mssg_img_sim, detector_img_sim and the variants of mssg_img_sim.yaml (resumable), evaluates each
-# on the held-out dataroot with its predictions, and writes OUT/colour/colour.md: the AP table with the paired differences
-# against MSSG and the `color` tag (mssg_img_sim and its train.seed=1 run form one row, mean ± std), the split of
-# the colour commands by whether their first colour word names the target, and where the predictions land. Prints
-# steps, CPU time and steps/s.
+# Trains mssg_sim, mssg_img_sim, detector_img_sim and the variants of mssg_img_sim.yaml (resumable), evaluates each on
+# the held-out dataroot with its predictions, and writes OUT/colour/colour.md: the AP table with the paired
+# differences against MSSG and the `color` tag (mssg_img_sim and its train.seed=1 run form one row, mean ± std), the
+# split of the colour commands by whether their first colour word names the target, and where the predictions land.
+# Prints steps, CPU time and steps/s.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"

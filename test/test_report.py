@@ -158,6 +158,46 @@ def test_cost_subcommand_and_bad_input(tmp_path, capsys):
     assert main(["--runs", str(FIXTURES / "mssg_s0"), "--eval", "missing.json"]) == 2
 
 
+
+def test_nouns_subcommand_scores_each_name_on_the_reworded_commands(sim_dataroot, tmp_path, capsys):
+    """The held-out words of the val programs; a run right exactly on the commands that call their target by one
+    name: that name 100.0, every other 0.0, and on the original words (the same tokens) the same split."""
+    from training.report import noun_names
+    from training.sim.reword import reword
+    from training.sim.wording import HELDOUT
+
+    original = json.loads((sim_dataroot / "talk2car" / "val_commands.json").read_text())
+    programs = json.loads((sim_dataroot / "sim" / "meta.json").read_text())["commands"]
+    words = tmp_path / "val_words.json"
+    words.write_text(json.dumps(reword(original, programs, "heldout", seed=3)))
+    name_of = noun_names(sim_dataroot, words, "heldout")
+    rows = {r["command_token"]: r for r in json.loads(words.read_text())["commands"]}
+    assert len(name_of) >= 0.9 * len(rows)  # only typos or the like leave a command out
+    for token, (noun, name) in name_of.items():
+        assert name in HELDOUT.nouns[noun] and f" {name}" in " " + rows[token]["command"].lower()
+    chosen = max(set(name_of.values()), key=lambda k: sum(v == k for v in name_of.values()))
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"name": "mssg_sim", "model": {"type": "mssg"}}))
+    per_command = [{"command_token": t, "category": "car", "tags": ["class"], "bev_iou": 0.0, "iou3d": 0.0,
+                    "correct": {k: {"A": name_of.get(t) == chosen, "B": False} for k in ("bev", "3d")}}
+                   for t in rows]
+    for name in ("words", "original"):
+        (run / f"{name}.json").write_text(json.dumps(summarize(per_command)))
+        (run / f"{name}_per_command.json").write_text(json.dumps(per_command))
+    assert main(["nouns", "--dataroot", str(sim_dataroot), "--commands", str(words), "--runs", str(run),
+                 "--eval", "words.json", "original.json"]) == 0
+    out = capsys.readouterr().out
+    n = sum(v == chosen for v in name_of.values())
+    assert f"| {chosen[0]} | {chosen[1]} | {n} | 100.0 | 100.0 |" in out
+    others = [line for line in out.splitlines() if line.startswith("| ") and "---" not in line
+              and not line.startswith("| noun") and f"| {chosen[1]} |" not in line]
+    assert others and all(line.endswith("| 0.0 | 0.0 |") for line in others)
+    args = ["nouns", "--dataroot", str(sim_dataroot), "--runs", str(run), "--eval", "words.json"]
+    assert main(args) == 2, "no --commands"
+    assert main(args + ["--commands", str(words), "--grammar", "klingon"]) == 2
+
 if __name__ == "__main__":
     if "--update" in sys.argv:
         make_fixtures()

@@ -5,6 +5,7 @@
     python -m training.report cost --runs RUN...
     python -m training.report colours --dataroot D [--commands F] --runs RUN... [--eval heldout.json]
     python -m training.report landing --dataroot D [--commands F] --runs RUN... [--predictions heldout_predictions.json]
+    python -m training.report nouns --dataroot D --commands F --grammar heldout --runs RUN... --eval A.json [B.json]
 
 Each RUN is a ``training.train`` folder. ``--eval NAME`` names one evaluated set per name: ``RUN/NAME``, a
 ``training.evaluate --json`` result (``val.json`` is the one training writes at its end; ``heldout.json`` the
@@ -35,6 +36,11 @@ Subcommands:
   the nearest annotated object within ``--radius`` m (BEV) of the predicted centre is the target, a same-class
   object of another colour, a same-class object of the same colour, or another class / nothing. Needs the
   predictions (``RUN/heldout_predictions.json`` from the comparison script, ``RUN/val_predictions.json``).
+- ``nouns``: BEV AP@A per name of the referred object, on a command file worded by ``--grammar``
+  (``training.sim.reword``): the name is the first of the grammar's names for the command's program noun
+  (``DATAROOT/sim/meta.json``) in its words; each ``--eval`` set is scored on those same commands (say, the held-out
+  words and the original words of the same programs), correctness averaged over the runs. Which unseen names the
+  model does not understand.
 """
 from __future__ import annotations
 
@@ -56,7 +62,7 @@ log = logging.getLogger("training.report")
 AP_KEYS = (("bev_ap", "A"), ("bev_ap", "B"), ("3d_ap", "A"), ("3d_ap", "B"))
 AP_HEAD = ("BEV AP@A", "BEV AP@B", "3D AP@A", "3D AP@B")
 ROW_KEYS = (("bev", "A"), ("bev", "B"), ("3d", "A"), ("3d", "B"))
-SUBCOMMANDS = ("cost", "colours", "landing")
+SUBCOMMANDS = ("cost", "colours", "landing", "nouns")
 
 
 # ----------------------------------------------------------------------------------------------------------- runs
@@ -468,6 +474,56 @@ def landing_table(labels: list[str], counts: list[dict[str, int]], tag: str | No
 
 # -------------------------------------------------------------------------------------------------------- CLI
 
+def noun_names(dataroot: Path, commands: Path, grammar: str, split: str = "val") -> dict[str, tuple[str, str]]:
+    """{command_token: (program noun, name)}: the first of ``grammar``'s names for the command's program noun in its
+    words (the longest at a position, so "pickup truck" before "pickup"); a command with none of them (a typo in
+    it) is left out."""
+    import re
+
+    from training.sim.wording import GRAMMARS
+
+    if grammar not in GRAMMARS:
+        raise ValueError(f"unknown grammar {grammar!r}; known: {sorted(GRAMMARS)}")
+    names = GRAMMARS[grammar].nouns
+    programs = _sim_meta(dataroot)["commands"]
+    out = {}
+    for c in _commands(dataroot, commands, split):
+        if c.command_token not in programs:
+            raise ValueError(f"command {c.command_token} of {commands} is not in {dataroot}/sim/meta.json: "
+                             "--commands must word that dataroot's programs")
+        key = programs[c.command_token]["program"]["noun"]
+        text = " " + re.sub(r"[^a-z ]+", " ", c.command.lower()) + " "
+        found = [(text.find(f" {n} "), -len(n), n) for n in set(names[key]) if f" {n} " in text]
+        if found:
+            out[c.command_token] = (key, min(found)[2])
+    return out
+
+
+def nouns_table(groups: list[dict], eval_names, name_of: dict[str, tuple[str, str]]) -> str:
+    """BEV AP@A per (program noun, name) on each evaluated set, correctness averaged over every run of ``groups``."""
+    sets = []
+    for name in eval_names:
+        per_run = [c for g in groups if (c := correctness(g, name)) is not None]
+        if not per_run:
+            raise ValueError(f"no run has {name} with its per-command results")
+        sets.append({t: np.mean([c[t][("bev", "A")] for c in per_run if t in c]) for t in name_of
+                     if any(t in c for c in per_run)})
+    by_name: dict[tuple[str, str], list[str]] = {}
+    for token, key in name_of.items():
+        by_name.setdefault(key, []).append(token)
+    lines = ["| noun | name | commands | " + " | ".join(f"`{n}`" for n in eval_names) + " |",
+             "|---|---|---:|" + "---:|" * len(eval_names)]
+    for (noun, name), tokens in sorted(by_name.items()):
+        cells = []
+        for scores in sets:
+            hit = [scores[t] for t in tokens if t in scores]
+            cells.append(f"{100.0 * np.mean(hit):.1f}" if hit else "-")
+        lines.append(f"| {noun} | {name} | {len(tokens)} | " + " | ".join(cells) + " |")
+    runs = sum(len(g["runs"]) for g in groups)
+    return "\n".join(lines) + (f"\n\nBEV AP@A (pooled) per name of the referred object, the commands' correctness "
+                               f"averaged over {runs} run(s).")
+
+
 def _write(text: str, out: Path | None) -> None:
     print(text, end="" if text.endswith("\n") else "\n")
     if out:
@@ -504,7 +560,7 @@ def _sub_parser(name: str) -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs", nargs="+", required=True, type=Path, help="training run folders")
     p.add_argument("--out", type=Path, help="write the markdown here (it is printed too)")
-    if name in ("colours", "landing"):
+    if name in ("colours", "landing", "nouns"):
         p.add_argument("--dataroot", required=True, type=Path, help="the simulated dataroot the runs were evaluated on")
         p.add_argument("--commands", type=Path, help="its command file (default DATAROOT/talk2car/SPLIT_commands.json)")
         p.add_argument("--split", default="val", help="command split of the dataroot")
@@ -516,6 +572,10 @@ def _sub_parser(name: str) -> argparse.ArgumentParser:
                        help="RUN/NAME: the predictions on that dataroot (training.evaluate --predictions-out)")
         p.add_argument("--tag", default="color", help="only the commands of this tag ('' for all)")
         p.add_argument("--radius", type=float, default=2.0, help="m: farther objects do not count as landed on")
+    if name == "nouns":
+        p.add_argument("--grammar", default="heldout", help="the grammar that worded --commands (training.sim.reword)")
+        p.add_argument("--eval", dest="eval_names", nargs="+", required=True, metavar="NAME",
+                       help="evaluated sets (RUN/NAME with per-command results) scored on the --commands' commands")
     return p
 
 
@@ -526,6 +586,12 @@ def _main(argv=None) -> int:
         name, args = argv[0], _sub_parser(argv[0]).parse_args(argv[1:])
         if name == "cost":
             _write(cost_table(args.runs), args.out)
+        elif name == "nouns":
+            if args.commands is None:
+                raise ValueError("nouns needs --commands: the command file --grammar worded")
+            groups = group_runs([read_run(r, args.eval_names) for r in args.runs])
+            name_of = noun_names(args.dataroot, args.commands, args.grammar, args.split)
+            _write(nouns_table(groups, args.eval_names, name_of), args.out)
         elif name == "colours":
             groups = group_runs([read_run(r, [args.eval_name]) for r in args.runs])
             split_of = colour_groups(args.dataroot, args.commands, args.split)

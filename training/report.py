@@ -472,8 +472,6 @@ def landing_table(labels: list[str], counts: list[dict[str, int]], tag: str | No
                                "(BEV centre distance) of the predicted centre.")
 
 
-# -------------------------------------------------------------------------------------------------------- CLI
-
 def noun_names(dataroot: Path, commands: Path, grammar: str, split: str = "val") -> dict[str, tuple[str, str]]:
     """{command_token: (program noun, name)}: the first of ``grammar``'s names for the command's program noun in its
     words (the longest at a position, so "pickup truck" before "pickup"); a command with none of them (a typo in
@@ -523,6 +521,8 @@ def nouns_table(groups: list[dict], eval_names, name_of: dict[str, tuple[str, st
     return "\n".join(lines) + (f"\n\nBEV AP@A (pooled) per name of the referred object, the commands' correctness "
                                f"averaged over {runs} run(s).")
 
+
+# -------------------------------------------------------------------------------------------------------- CLI
 
 def _write(text: str, out: Path | None) -> None:
     print(text, end="" if text.endswith("\n") else "\n")

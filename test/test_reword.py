@@ -112,3 +112,42 @@ def test_reword_parts_change_only_their_words(sim_dataroot, tmp_path):
     # a training noun inside a held-out one ("vehicle" in "motor vehicle") may appear
     only_training = {n for n in training_nouns if not any(n in h for names in HELDOUT.nouns.values() for h in names)}
     assert not any(f" {n} " in f" {r['command'].lower()} " for r in rows for n in only_training)
+
+
+def test_train_rewording_words_a_share_of_the_train_commands_again(sim_dataroot, tmp_path):
+    """data.train_rewording: about half of the train commands in the paraphrase grammar's words, drawn per command
+    (the same draw as the simulator's --train-wording train paraphrase), tokens and targets kept, val untouched; the
+    held-out grammar, a bad share and a dataroot without the sidecar are refused."""
+    import shutil
+
+    from training.data.builder import build_dataset
+    from training.data.talk2car import load_commands
+    from training.sim.reword import reword_share
+
+    config = {"data": {"dataroot": str(sim_dataroot), "train_rewording": {"seed": 4}}}
+    plain = build_dataset({"data": {"dataroot": str(sim_dataroot)}}, "train").commands
+    mixed = build_dataset(config, "train").commands
+    assert [c.command_token for c in mixed] == [c.command_token for c in plain]
+    changed = [a.command != b.command for a, b in zip(plain, mixed)]
+    assert 0.25 < np.mean(changed) < 0.75
+    for a, b in zip(plain, mixed):
+        assert a.box_token == b.box_token and a.tags == b.tags
+    own = {n for names in PARAPHRASE.nouns.values() for n in names} - {n for v in TRAIN.nouns.values() for n in v}
+    assert any(any(f" {n}" in c.command.lower() for n in own) for c, ch in zip(mixed, changed) if ch)
+    val = build_dataset(config, "val").commands
+    assert [c.command for c in val] == [c.command for c in build_dataset({"data": {"dataroot": str(sim_dataroot)}},
+                                                                          "val").commands]
+    programs = json.loads((sim_dataroot / "sim" / "meta.json").read_text())["commands"]
+    commands = load_commands(sim_dataroot / "talk2car" / "train_commands.json")
+    assert reword_share(commands, programs, "paraphrase", 0.0) == commands
+    assert all(a.command != b.command for a, b in zip(commands, reword_share(commands, programs, "paraphrase", 1.0)))
+    with pytest.raises(ValueError, match="evaluation only"):
+        reword_share(commands, programs, "heldout", 0.5)
+    with pytest.raises(ValueError, match="share"):
+        reword_share(commands, programs, "paraphrase", 1.5)
+    bare = tmp_path / "bare"
+    shutil.copytree(sim_dataroot, bare, ignore=shutil.ignore_patterns("meta.json"))
+    with pytest.raises(FileNotFoundError, match="simulated dataroot"):
+        build_dataset({"data": {"dataroot": str(bare), "train_rewording": {}}}, "train")
+    with pytest.raises(ValueError, match="data.train_rewording"):
+        build_dataset({"data": {"dataroot": str(sim_dataroot), "train_rewording": {"fraction": 0.5}}}, "train")

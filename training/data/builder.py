@@ -21,6 +21,8 @@ load is the slow part).
       unique_keyframes: false       # detector: one command per keyframe (train split only)
       paint_points: false           # append CAM_FRONT's r, g, b to each point (models.inputs.paint_points)
       dev_fraction: 0               # > 0: hold out this share of the train file's scenes as split "dev"
+      train_rewording: null         # simulated dataroots: {grammar: paraphrase, share: 0.5, seed: 0} words that
+                                    # share of the train commands again by a second training grammar (sim/meta.json)
 
 The dev split is how checkpoints are selected without touching val (the split the paper reports). With
 ``data.dev_fraction`` f > 0, ``split("dev")`` is the commands of the train command file on round(f x scenes)
@@ -50,7 +52,7 @@ class Talk2CarNuScenes:
     """Talk2Car command files on a nuScenes-format dataroot; the tables are loaded on first use, once."""
 
     KEYS = ("type", "dataroot", "version", "train_commands", "val_commands", "front_camera_filter", "load_image",
-            "n_sweeps", "augment", "all_boxes", "unique_keyframes", "dev_fraction", "paint_points")
+            "n_sweeps", "augment", "all_boxes", "unique_keyframes", "dev_fraction", "paint_points", "train_rewording")
 
     def __init__(self, config: dict, dataroot: str | Path | None = None, version: str | None = None):
         data_cfg = config.setdefault("data", {})
@@ -97,6 +99,23 @@ class Talk2CarNuScenes:
         return ([c for c, s in zip(commands, scenes) if s not in dev],
                 [c for c, s in zip(commands, scenes) if s in dev])
 
+    def reworded(self, commands: list) -> list:
+        """``data.train_rewording`` on the train commands (``training.sim.reword.reword_share``)."""
+        from training.metrics import load_json
+        from training.sim.reword import reword_share
+
+        spec = self.data_cfg["train_rewording"]
+        if not isinstance(spec, dict) or set(spec) - {"grammar", "share", "seed"}:
+            raise ValueError(f"data.train_rewording must be a mapping of grammar, share, seed, got {spec!r}")
+        sidecar = self.root / "sim" / "meta.json"
+        if not sidecar.is_file():
+            raise FileNotFoundError(f"{sidecar} is missing: data.train_rewording needs a simulated dataroot")
+        spec = {"grammar": "paraphrase", "share": 0.5, "seed": 0, **spec}
+        out = reword_share(commands, load_json(sidecar, "simulator sidecar")["commands"], **spec)
+        log.info("train split: %d of %d commands worded again by the %s grammar (data.train_rewording)",
+                 sum(a.command != b.command for a, b in zip(out, commands)), len(out), spec["grammar"])
+        return out
+
     def split(self, name: str, commands: str | Path | None = None, augment: bool = False) -> Talk2CarDataset:
         """``train``, ``val``, ``test`` (DATAROOT/talk2car/NAME_commands.json or data.NAME_commands), or ``dev``
         (carved from the train commands, or from ``commands`` when given, by ``data.dev_fraction``)."""
@@ -111,6 +130,8 @@ class Talk2CarNuScenes:
             source = held if name == "dev" else kept
             log.info("%s split: %d commands from %s (data.dev_fraction %g, scene-disjoint)", name, len(source),
                      Path(commands) if commands else self.commands_path("train"), self.dev_fraction)
+        if name == "train" and cfg.get("train_rewording") is not None:
+            source = self.reworded(source if isinstance(source, list) else load_commands(source))
         return Talk2CarDataset(
             self.root, source, version=self.version,
             nusc=self.nusc, front_camera_filter=bool(cfg.get("front_camera_filter", True)),

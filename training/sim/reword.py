@@ -48,6 +48,34 @@ def reword(commands: dict, programs: dict, grammar: str = "heldout", seed: int =
     return out
 
 
+def reword_share(commands: list, programs: dict, grammar: str, share: float, seed: int = 0) -> list:
+    """``commands`` (``Talk2CarCommand``s of a simulated dataroot) with a ``share`` of them, drawn per command in
+    order, worded again by the training grammar ``grammar`` from their programs (``programs``: the sidecar's
+    ``commands``): what ``python -m training.sim --train-wording train GRAMMAR`` draws at share 0.5, on the scenes
+    of an existing dataroot (``data.train_rewording``). The held-out grammar is refused: it is for evaluation only."""
+    from dataclasses import replace
+
+    from training.sim.wording import TRAINING_GRAMMARS
+
+    if grammar not in TRAINING_GRAMMARS:
+        raise ValueError(f"data.train_rewording.grammar must be a training grammar {list(TRAINING_GRAMMARS)} (the "
+                         f"held-out grammar is for evaluation only), got {grammar!r}")
+    if not 0.0 <= float(share) <= 1.0:
+        raise ValueError(f"data.train_rewording.share must be in [0, 1], got {share}")
+    missing = [c.command_token for c in commands if c.command_token not in programs]
+    if missing:
+        raise ValueError(f"{len(missing)} of {len(commands)} commands have no program in the sidecar (first: "
+                         f"{missing[0]}): data.train_rewording needs a simulated dataroot's sim/meta.json")
+    rng = np.random.default_rng(seed)
+    out = []
+    for c in commands:
+        if rng.random() < share:
+            c = replace(c, command=word(Program.from_dict(programs[c.command_token]["program"]), rng,
+                                        GRAMMARS[grammar]))
+        out.append(c)
+    return out
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m training.sim.reword", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)

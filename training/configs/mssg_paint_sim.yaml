@@ -4,6 +4,11 @@
 _base_: mssg_late_sim.yaml
 data:
   paint_points: true
+  # half the train commands worded again by the paraphrase grammar (colour after a vehicle's noun, its own names and
+  # templates; training.sim.reword.reword_share): at the main job's 3,396 steps of 1 keyframe on its data, 2 seeds,
+  # dev words (the held-out grammar) +5.3 ± 0.9 BEV AP@A paired (colour +13.1), dev -0.9 ± 0.8; held out (seed 11)
+  # words +4.3 ± 1.0, -1.4 ± 0.8 in the training words; null = the training grammar only
+  train_rewording: {grammar: paraphrase, share: 0.5, seed: 0}
 model:
   attributes:           # weak labels from the command's words (no annotation needed)
     words: [white, black, silver, "grey|gray", red, blue, green, yellow, orange, brown]

@@ -8,9 +8,10 @@
 # on a slower day of that host, held out 71.8 / 57.0, +3.5 ± 0.9 paired, every tag >= 50. Meant for twice the main
 # job's scenes: python -m training.sim --out D --seed 0 --train 32000 --commands-per-keyframe 6 12. Resumable:
 # python -m training.train ... --resume continues from RUN/last/ (saved every 500 steps). RUN/model is the last
-# step; nothing is selected on val. Those runs predate the spatial prior (model.spatial_prior, stop 26) and the
-# colour label rule (model.attributes.label_rule: before_relation, stop 27), which the recipe now has:
-# --set model.spatial_prior=null --set model.attributes.label_rule=first trains what they trained.
+# step; nothing is selected on val. Those runs predate the spatial prior (model.spatial_prior, stop 26), the
+# colour label rule (model.attributes.label_rule: before_relation, stop 27) and the second grammar
+# (data.train_rewording, stop 28), which the recipe now has: --set model.spatial_prior=null --set
+# model.attributes.label_rule=first --set data.train_rewording=null trains what they trained.
 _base_: mssg_paint_sim.yaml
 train:
   steps: 20000

@@ -45,7 +45,10 @@ DEFAULT_COMMANDS_PER_KEYFRAME = (6, 12)
 # keyframes per second in three rounds (intra-op threads scale poorly on this model's small ops); the two quick
 # starts back to back: 1,708 steps of 2 keyframes against 2,653 of 1, held out +1.2 ± 1.0 (one seed each; README)
 DEFAULT_PROCESSES = 2
-CALIBRATION_STEPS = (10, 30)     # steps/s measured between these two logged steps of a throwaway run
+# steps/s measured between these two logged steps of a throwaway run: steps 10-30 read 3.70 and 3.10 steps/s in two
+# clean-clone quick starts (stops 27, 28) whose 2-process runs both went at 3.35 over the run, so one chose 2,012
+# steps and finished in 14 min 39 s, the other 1,617 and 12 min 56 s; 50 steps (about 15 s) average more of that out
+CALIBRATION_STEPS = (10, 60)
 # kept for what follows the training steps (the trainer's start-up, save and val evaluation, the shuffled
 # evaluation, gallery, table), in training steps of this machine, so that it scales with the machine as they do:
 # 65 s in a clean-clone quick start on a 2-core host (the dataset index vectorised, val evaluated once), ~220 steps
@@ -80,6 +83,7 @@ def calibrate(py: str, config: str, overrides: list[str], dataroot: Path, folder
            "--set", "train.save_every_steps=0"]
     for item in overrides:
         cmd += ["--set", item]
+    cmd += ["--set", f"train.steps={last}"]  # a schedule that reaches the last timed step, whatever the overrides
     run_step("calibrate", cmd, env=env)
     records = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
     elapsed = {r["step"]: r["elapsed_s"] for r in records if r.get("type") == "train"}

@@ -17,12 +17,13 @@ import copy
 import json
 import logging
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from training.sim.commands import Program
-from training.sim.wording import GRAMMARS, PARTS, TRAIN, with_parts, word
+from training.sim.wording import GRAMMARS, PARTS, TRAIN, TRAINING_GRAMMARS, with_parts, word
 
 log = logging.getLogger("training.sim.reword")
 
@@ -53,10 +54,6 @@ def reword_share(commands: list, programs: dict, grammar: str, share: float, see
     order, worded again by the training grammar ``grammar`` from their programs (``programs``: the sidecar's
     ``commands``): what ``python -m training.sim --train-wording train GRAMMAR`` draws at share 0.5, on the scenes
     of an existing dataroot (``data.train_rewording``). The held-out grammar is refused: it is for evaluation only."""
-    from dataclasses import replace
-
-    from training.sim.wording import TRAINING_GRAMMARS
-
     if grammar not in TRAINING_GRAMMARS:
         raise ValueError(f"data.train_rewording.grammar must be a training grammar {list(TRAINING_GRAMMARS)} (the "
                          f"held-out grammar is for evaluation only), got {grammar!r}")

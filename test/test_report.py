@@ -158,7 +158,6 @@ def test_cost_subcommand_and_bad_input(tmp_path, capsys):
     assert main(["--runs", str(FIXTURES / "mssg_s0"), "--eval", "missing.json"]) == 2
 
 
-
 def test_nouns_subcommand_scores_each_name_on_the_reworded_commands(sim_dataroot, tmp_path, capsys):
     """The held-out words of the val programs; a run right exactly on the commands that call their target by one
     name: that name 100.0, every other 0.0, and on the original words (the same tokens) the same split."""
@@ -197,6 +196,7 @@ def test_nouns_subcommand_scores_each_name_on_the_reworded_commands(sim_dataroot
     args = ["nouns", "--dataroot", str(sim_dataroot), "--runs", str(run), "--eval", "words.json"]
     assert main(args) == 2, "no --commands"
     assert main(args + ["--commands", str(words), "--grammar", "klingon"]) == 2
+
 
 if __name__ == "__main__":
     if "--update" in sys.argv:

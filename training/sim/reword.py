@@ -28,6 +28,14 @@ from training.sim.wording import GRAMMARS, PARTS, TRAIN, TRAINING_GRAMMARS, with
 log = logging.getLogger("training.sim.reword")
 
 
+def _require_programs(tokens: list, programs: dict, who: str) -> None:
+    """Every command token has its program in the sidecar, else a ValueError naming the first that has none."""
+    missing = [t for t in tokens if t not in programs]
+    if missing:
+        raise ValueError(f"{len(missing)} of {len(tokens)} commands have no program in the sidecar (first: "
+                         f"{missing[0]}); {who} needs a simulated dataroot's sim/meta.json")
+
+
 def reword(commands: dict, programs: dict, grammar: str = "heldout", seed: int = 0, parts=None) -> dict:
     """A copy of a Talk2Car command file (``{"commands": [...], ...}``) with every ``command`` text re-worded from
     its program (``programs``: command token -> ``{"program": Program.to_dict()}``, the sidecar's ``commands``);
@@ -38,10 +46,7 @@ def reword(commands: dict, programs: dict, grammar: str = "heldout", seed: int =
     rows = commands.get("commands") if isinstance(commands, dict) else None
     if not isinstance(rows, list):
         raise ValueError("not a Talk2Car command file: no 'commands' list")
-    missing = [r.get("command_token") for r in rows if r.get("command_token") not in programs]
-    if missing:
-        raise ValueError(f"{len(missing)} of {len(rows)} commands have no program in the sidecar (first: "
-                         f"{missing[0]}); reword needs a simulated dataroot's sim/meta.json")
+    _require_programs([r.get("command_token") for r in rows], programs, "reword")
     rng = np.random.default_rng(seed)
     out = copy.deepcopy(commands)
     for row in out["commands"]:
@@ -59,10 +64,7 @@ def reword_share(commands: list, programs: dict, grammar: str, share: float, see
                          f"held-out grammar is for evaluation only), got {grammar!r}")
     if not 0.0 <= float(share) <= 1.0:
         raise ValueError(f"data.train_rewording.share must be in [0, 1], got {share}")
-    missing = [c.command_token for c in commands if c.command_token not in programs]
-    if missing:
-        raise ValueError(f"{len(missing)} of {len(commands)} commands have no program in the sidecar (first: "
-                         f"{missing[0]}): data.train_rewording needs a simulated dataroot's sim/meta.json")
+    _require_programs([c.command_token for c in commands], programs, "data.train_rewording")
     rng = np.random.default_rng(seed)
     out = []
     for c in commands:

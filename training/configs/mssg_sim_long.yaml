@@ -12,7 +12,7 @@
 # colour label rule (model.attributes.label_rule: before_relation, stop 27) and the second grammar
 # (data.train_rewording, stop 28), which the recipe now has: --set model.spatial_prior=null --set
 # model.attributes.label_rule=first --set data.train_rewording=null trains what they trained. With them (stop 29,
-# 2 processes, 99 min on that host): held out 72.8 / 59.1, +1.1 ± 0.9 paired, held-out words 58.4 (0.80x, +6.1).
+# 2 processes, 99 min on a 2-core host): held out 72.8 / 59.1, +1.1 ± 0.9 paired, held-out words 58.4 (0.80x, +6.1).
 _base_: mssg_paint_sim.yaml
 train:
   steps: 20000

@@ -110,11 +110,7 @@ class Talk2CarNuScenes:
         sidecar = self.root / "sim" / "meta.json"
         if not sidecar.is_file():
             raise FileNotFoundError(f"{sidecar} is missing: data.train_rewording needs a simulated dataroot")
-        spec = {"grammar": "paraphrase", "share": 0.5, "seed": 0, **spec}
-        out = reword_share(commands, load_json(sidecar, "simulator sidecar")["commands"], **spec)
-        log.info("train split: %d of %d commands worded again by the %s grammar (data.train_rewording)",
-                 sum(a.command != b.command for a, b in zip(out, commands)), len(out), spec["grammar"])
-        return out
+        return reword_share(commands, load_json(sidecar, "simulator sidecar")["commands"], **spec)
 
     def split(self, name: str, commands: str | Path | None = None, augment: bool = False) -> Talk2CarDataset:
         """``train``, ``val``, ``test`` (DATAROOT/talk2car/NAME_commands.json or data.NAME_commands), or ``dev``

@@ -54,7 +54,8 @@ def reword(commands: dict, programs: dict, grammar: str = "heldout", seed: int =
     return out
 
 
-def reword_share(commands: list, programs: dict, grammar: str, share: float, seed: int = 0) -> list:
+def reword_share(commands: list, programs: dict, grammar: str = "paraphrase", share: float = 0.5,
+                 seed: int = 0) -> list:
     """``commands`` (``Talk2CarCommand``s of a simulated dataroot) with a ``share`` of them, drawn per command in
     order, worded again by the training grammar ``grammar`` from their programs (``programs``: the sidecar's
     ``commands``): what ``python -m training.sim --train-wording train GRAMMAR`` draws at share 0.5, on the scenes
@@ -72,6 +73,8 @@ def reword_share(commands: list, programs: dict, grammar: str, share: float, see
             c = replace(c, command=word(Program.from_dict(programs[c.command_token]["program"]), rng,
                                         GRAMMARS[grammar]))
         out.append(c)
+    log.info("train split: %d of %d commands worded again by the %s grammar (data.train_rewording)",
+             sum(a.command != b.command for a, b in zip(out, commands)), len(out), grammar)
     return out
 
 

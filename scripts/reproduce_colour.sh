@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The colour analysis ("Colour and the camera branch" in the README: the paper's recipe, mssg_sim and mssg_img_sim,
-# on their own schedules), after scripts/reproduce_comparison.sh (it reuses that script's held-out dataroot
-# OUT/heldout; its own runs go to OUT/colour):
+# The colour analysis ("Colour and the camera branch" in the README and docs/EXPERIMENTS.md: the paper's recipe,
+# mssg_sim and mssg_img_sim, on their own schedules), after scripts/reproduce_comparison.sh (it reuses that
+# script's held-out dataroot OUT/heldout; its own runs go to OUT/colour):
 #   bash scripts/reproduce_colour.sh          # D=runs/quickstart/sim OUT=runs/comparison
 # Trains mssg_sim, mssg_img_sim, detector_img_sim and the variants of mssg_img_sim.yaml (resumable), evaluates each on
 # the held-out dataroot with its predictions, and writes OUT/colour/colour.md: the AP table with the paired

@@ -35,7 +35,7 @@ log = logging.getLogger("training.quickstart")
 # The whole quick start (install excluded) within 15 minutes: 14 leave a margin for process start-ups.
 DEFAULT_BUDGET_MINUTES = 14.0
 # 4x the simulator's default scenes: at the same 928 steps, +4.2 ± 1.1 BEV AP@A on a 2,000-command dev dataroot
-# of another seed (31.4 against 27.2; the README's "Accuracy per CPU-second")
+# of another seed (31.4 against 27.2; docs/EXPERIMENTS.md, "Choices, measured on a dev dataroot")
 DEFAULT_TRAIN_COMMANDS = 16000
 # twice the simulator's default commands per train keyframe, on the same ~160 scenes: at 928 steps +3.5 ± 1.0 BEV
 # AP@A on the dev dataroot (34.9 against 31.4) for 1.33x the CPU per step (the scenes' BEV is computed once per
@@ -43,7 +43,8 @@ DEFAULT_TRAIN_COMMANDS = 16000
 DEFAULT_COMMANDS_PER_KEYFRAME = (6, 12)
 # two processes of one keyframe each: on a 2-core host, back to back with one 2-thread process, 1.22-1.72x the
 # keyframes per second in three rounds (intra-op threads scale poorly on this model's small ops); the two quick
-# starts back to back: 1,708 steps of 2 keyframes against 2,653 of 1, held out +1.2 ± 1.0 (one seed each; README)
+# starts back to back: 1,708 steps of 2 keyframes against 2,653 of 1, held out +1.2 ± 1.0 (one seed each;
+# docs/EXPERIMENTS.md, "Two training processes")
 DEFAULT_PROCESSES = 2
 # steps/s measured between these two logged steps of a throwaway run: steps 10-30 read 3.70 and 3.10 steps/s in two
 # clean-clone quick starts (stops 27, 28) whose 2-process runs both went at 3.35 over the run, so one chose 2,012

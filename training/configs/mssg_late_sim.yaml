@@ -31,7 +31,8 @@ train:
   group_by_keyframe: true
   # keyframes per step, each with all its commands (~9 on the main job's data): 1 keyframe, twice the steps of 2 for
   # 1.09x the CPU, dev +2.1 ± 1.0 BEV AP@A over 3 training seeds; at the main job's budget held out +0.6 over 2
-  # (README, "Training seeds"); per process: the quick start's two torchrun processes make 2 keyframes per step
+  # (docs/EXPERIMENTS.md, "Training seeds"); per process: the quick start's two torchrun processes make 2
+  # keyframes per step
   batch_size: 1
   # the pretrained embeddings and first BERT layer stay as pretrained, the top layer fine-tunes at lr/10: no gradient
   # below it, 1.16x the steps per CPU-second; at equal steps dev +0.6 ± 1.0 (1,000), held out -1.8 ± 1.0 (1,125)

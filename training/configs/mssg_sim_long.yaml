@@ -3,16 +3,16 @@
 # 20,000 steps, a fixed step count whatever the dataroot's size, sized for 2 hours on 2 CPU cores: 68 minutes of
 # training (4.89 steps/s) on a 2-core host with a 124-144 GFLOP/s 2-thread matmul, before the simulation and the
 # evaluations (a 2-core host on a slow day, matmul 27-67 GFLOP/s: 1.6-3.0 steps/s, 2-3.5 hours).
-# There, held out 68.3 / 51.6 BEV AP@A / @B against the main job's 46.0 (README). On two processes (OMP_NUM_THREADS=1
-# torchrun --standalone --nproc_per_node=2 -m training.train ...: 2 keyframes per step, twice the keyframes) 100 min
-# on a slower day of that host, held out 71.8 / 57.0, +3.5 ± 0.9 paired, every tag >= 50. Meant for twice the main
-# job's scenes: python -m training.sim --out D --seed 0 --train 32000 --commands-per-keyframe 6 12. Resumable:
-# python -m training.train ... --resume continues from RUN/last/ (saved every 500 steps). RUN/model is the last
-# step; nothing is selected on val. Those runs predate the spatial prior (model.spatial_prior, stop 26), the
+# There, held out 68.3 / 51.6 BEV AP@A / @B against the main job's 46.0 (docs/EXPERIMENTS.md). On two processes
+# (OMP_NUM_THREADS=1 torchrun --standalone --nproc_per_node=2 -m training.train ...: 2 keyframes per step, twice the
+# keyframes) 100 min on a slower day of that host, held out 71.8 / 57.0, +3.5 ± 0.9 paired, every tag >= 50. Meant for
+# twice the main job's scenes: python -m training.sim --out D --seed 0 --train 32000 --commands-per-keyframe 6 12.
+# Resumable: python -m training.train ... --resume continues from RUN/last/ (saved every 500 steps). RUN/model is the
+# last step; nothing is selected on val. Those runs predate the spatial prior (model.spatial_prior, stop 26), the
 # colour label rule (model.attributes.label_rule: before_relation, stop 27) and the second grammar
 # (data.train_rewording, stop 28), which the recipe now has: --set model.spatial_prior=null --set
-# model.attributes.label_rule=first --set data.train_rewording=null trains what they trained. With them (stop 29,
-# 2 processes, 99 min on a 2-core host): held out 72.8 / 59.1, +1.1 ± 0.9 paired, held-out words 58.4 (0.80x, +6.1).
+# model.attributes.label_rule=first --set data.train_rewording=null trains what they trained. With them (stop 29, 2
+# processes, 99 min on a 2-core host): held out 72.8 / 59.1, +1.1 ± 0.9 paired, held-out words 58.4 (0.80x, +6.1).
 _base_: mssg_paint_sim.yaml
 train:
   steps: 20000

@@ -1,4 +1,4 @@
-# The light camera branch (mssg_late_img_sim, README "A light camera branch at the main job's budget"): a one-stage,
+# The light camera branch (mssg_late_img_sim, docs/EXPERIMENTS.md, "Where the wrong boxes land"): a one-stage,
 # quarter-width ResNet-18 at 320 x 180 beside the lifted pixels themselves, which carry the colour from the first
 # step (a bigger ResNet from random weights costs most of the branch's time). detector_img_light_sim uses the same
 # branch, so that MSSG+Pre+Img can start every image tensor from it.

@@ -87,6 +87,7 @@ class TextBEVFusion(nn.Module):
         + each cell's attention read of ``tokens`` (B, T, C_text), ``token_mask`` (B, T). ``bev`` is one map per
         command, or with ``cloud_index`` (B,) one per cloud: the command-free query then runs once per cloud."""
         gate = self.text_proj(text)[:, :, None, None]
+        bev = bev.contiguous()  # WSA's output is channels-last: the product and the per-command head run on NCHW
         if not self.word_attention:
             return gate * per_command(bev, cloud_index)
         if tokens is None or token_mask is None:

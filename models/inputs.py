@@ -160,10 +160,16 @@ def grounding_inputs(batch: dict) -> tuple[list, list[str], Optional[torch.Tenso
 
 
 def per_command(tensor: torch.Tensor, cloud_index: Optional[torch.Tensor]) -> torch.Tensor:
-    """A per-cloud tensor (C, ...) -> per-command (B, ...); unchanged for an ungrouped batch. ``index_select``, not
-    ``tensor[index]``: its backward is an ``index_add_``, where indexing's accumulating ``index_put_`` cost 7x as
-    much on CPU (16 against 2.3 ms for a 64-channel map gathered to 11 commands, forward + backward)."""
-    return tensor if cloud_index is None else tensor.index_select(0, cloud_index.to(tensor.device))
+    """A per-cloud tensor (C, ...) -> per-command (B, ...); unchanged for an ungrouped batch. One cloud (a grouped
+    batch of one keyframe, as the main job trains on each process) gives a broadcast view, whose backward is a sum
+    over the commands: ``index_select``'s backward is a scatter-add, 15 ms for a 64-channel map gathered to 10
+    commands on 1 CPU thread. Several clouds: ``index_select``, not ``tensor[index]``, whose accumulating
+    ``index_put_`` backward cost 7x as much again."""
+    if cloud_index is None:
+        return tensor
+    if tensor.shape[0] == 1:
+        return tensor.expand(cloud_index.shape[0], *tensor.shape[1:])
+    return tensor.index_select(0, cloud_index.to(tensor.device))
 
 
 def project_to_image(points: np.ndarray, lidar2cam: np.ndarray, intrinsic: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

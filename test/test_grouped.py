@@ -91,15 +91,17 @@ def test_grouped_batch_gives_the_per_command_outputs_in_eval_mode(image):
 
 
 @pytest.mark.parametrize("late", [False, True])
-def test_grouped_train_loss_and_gradients_match_per_command_with_dense_softmax(late):
-    """The gather of per-cloud maps to commands (models.inputs.per_command) must sum each cloud's gradient over
-    its commands: the grouped batch's parameter gradients equal those of the cloud repeated per command."""
+@pytest.mark.parametrize("keyframes", [1, 3])
+def test_grouped_train_loss_and_gradients_match_per_command_with_dense_softmax(late, keyframes):
+    """The gather of per-cloud maps to commands (models.inputs.per_command: a broadcast view for one keyframe, as
+    the main job trains, an index_select for several) must sum each cloud's gradient over its commands: the
+    grouped batch's parameter gradients equal those of the cloud repeated per command."""
     torch.manual_seed(0)
     cfg = config()
     cfg["model"]["loss"]["gamma"] = 1.0  # no random mask, so both losses are deterministic
     cfg["model"]["fusion"].update(late=late, word_attention=8 if late else 0)
     model = build_model(cfg).eval()  # eval: BatchNorm statistics do not depend on the batch layout
-    groups = clouds()
+    groups = clouds(n=keyframes)
     grouped, flat = collate_grouped(groups), collate([s for g in groups for s in g])
     grads = []
     for batch in (grouped, flat):

@@ -29,7 +29,7 @@ from models.registry import Registry
 
 class TextFeatures(NamedTuple):
     pooled: torch.Tensor   # (B, C): [CLS] (bert) or the final Bi-GRU states (gru)
-    tokens: torch.Tensor   # (B, T, C): every token's feature, padded
+    tokens: torch.Tensor   # (B, T, C): every token's feature, zero at the padding
     mask: torch.Tensor     # (B, T) bool: True for real tokens, False for padding
 
 
@@ -75,9 +75,36 @@ class BertTextEncoder(nn.Module):
                                 return_tensors="pt")
         device = self.bert.embeddings.word_embeddings.weight.device
         tokens = {k: v.to(device) for k, v in tokens.items()}
-        hidden = self.bert(**tokens).last_hidden_state
         mask = tokens["attention_mask"].bool()
+        hidden = self._packed_layers(self.bert.embeddings(input_ids=tokens["input_ids"],
+                                                          token_type_ids=tokens.get("token_type_ids")), mask)
         return TextFeatures(POOLINGS[self.pooling](hidden, mask), hidden, mask)
+
+    def _packed_layers(self, embedded: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The BertModel's layers on the real tokens only: a keyframe's commands pad to the longest (29 % of the
+        main job's tokens are padding), and every linear layer, LayerNorm and GELU of a layer acts per token, so
+        only the self-attention sees the padded (B, T) grid (padding masked as keys, as the BertModel masks it).
+        The real tokens' features equal the BertModel's; the padded positions are zero (every reader masks them).
+        (B, T, C) embeddings -> (B, T, C)."""
+        b, t, c = embedded.shape
+        real = mask.reshape(-1).nonzero().squeeze(1)          # the real tokens' rows of the flattened (B * T) grid
+        x = embedded.reshape(b * t, c).index_select(0, real)  # (N, C)
+        key_mask = mask[:, None, None, :]
+        for layer in self.bert.encoder.layer:
+            attn = layer.attention.self
+            heads, width = attn.num_attention_heads, attn.attention_head_size
+
+            def grid(projected: torch.Tensor) -> torch.Tensor:  # (N, C) -> (B, heads, T, d), zeros at the padding
+                full = projected.new_zeros(b * t, projected.shape[1]).index_copy(0, real, projected)
+                return full.view(b, t, heads, width).transpose(1, 2)
+
+            context = torch.nn.functional.scaled_dot_product_attention(
+                grid(attn.query(x)), grid(attn.key(x)), grid(attn.value(x)), attn_mask=key_mask,
+                dropout_p=attn.dropout.p if self.training else 0.0, scale=attn.scaling)
+            context = context.transpose(1, 2).reshape(b * t, heads * width).index_select(0, real)
+            x = layer.attention.output(context, x)             # dense, dropout, LayerNorm(+ residual)
+            x = layer.output(layer.intermediate(x), x)         # the feed-forward block, the same way
+        return x.new_zeros(b * t, c).index_copy(0, real, x).view(b, t, c)
 
     def forward(self, commands: Sequence[str]) -> torch.Tensor:
         return self.encode(commands).pooled

@@ -185,6 +185,27 @@ def test_text_encoder_shapes_and_padding_invariance(kind):
         assert torch.all(text.tokens[0, lengths[0]:] == 0)
 
 
+def test_bert_encoder_on_real_tokens_only_equals_the_bertmodel_and_its_gradients():
+    """The encoder runs the layers on the real tokens alone (the padding skipped): the BertModel's own forward on
+    the padded batch is the oracle, for the features of every real token and for the weights' gradients."""
+    model = build_model(small_config(text_encoder={"type": "bert", "num_layers": 2})).eval()
+    encoder = model.text_encoder
+    commands = ["stop", "park behind the white truck on the right side of the road", "follow the second red car"]
+    text = encoder.encode(commands)
+    (text.tokens[text.mask] ** 2).sum().backward()
+    ours = {name: p.grad.clone() for name, p in encoder.bert.named_parameters()}
+    encoder.zero_grad()
+    tokens = encoder.tokenizer(commands, padding=True, return_tensors="pt")
+    reference = encoder.bert(**tokens).last_hidden_state
+    mask = tokens["attention_mask"].bool()
+    assert torch.equal(mask, text.mask) and mask.sum() < mask.numel()  # the batch has padding to skip
+    torch.testing.assert_close(text.tokens[mask], reference[mask], rtol=1e-5, atol=1e-5)
+    assert torch.all(text.tokens[~mask] == 0)
+    (reference[mask] ** 2).sum().backward()
+    for name, p in encoder.bert.named_parameters():
+        torch.testing.assert_close(ours[name], p.grad, rtol=1e-4, atol=1e-4, msg=name)
+
+
 def test_bert_mean_pooling_is_the_mean_of_the_real_tokens():
     model = build_model(small_config(text_encoder={"type": "bert", "num_layers": 2, "pooling": "mean"})).eval()
     commands = ["stop next to the red car", "park behind the white truck on the right side of the road"]

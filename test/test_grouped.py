@@ -189,6 +189,28 @@ def test_grouped_epoch_batches_shard_one_global_step_over_ranks():
         grouped_epoch_batches(groups, 2, 0, 0, rank=2, world=2)
 
 
+def test_the_ranks_of_a_step_get_keyframes_of_about_as_many_commands():
+    """Each rank waits at the gradient all-reduce for the one with the most commands: a step's keyframes have
+    about the same number of commands (6 to 11 per keyframe, as in the main job's data), every epoch a new
+    order, every keyframe of a full step used once."""
+    rng = np.random.default_rng(0)
+    groups, start = [], 0
+    for n in rng.integers(6, 12, 301):
+        groups.append(list(range(start, start + n)))
+        start += n
+    for epoch in (0, 1):
+        shards = [grouped_epoch_batches(groups, 1, epoch, seed=0, rank=r, world=2) for r in (0, 1)]
+        assert len(shards[0]) == len(shards[1]) == 150
+        gaps = [abs(len(a[0]) - len(b[0])) for a, b in zip(*shards)]
+        assert np.mean(gaps) < 0.5 and max(gaps) <= 2  # random pairs: 1.9 on average
+        used = [i for shard in shards for step in shard for g in step for i in g]
+        assert len(used) == len(set(used)) and len({tuple(step[0]) for s in shards for step in s}) == 300
+    first, second = ([grouped_epoch_batches(groups, 1, e, seed=0, rank=0, world=2) for e in (0, 1)])
+    assert first != second
+    sizes = [len(step[0]) for step in first]
+    assert sizes != sorted(sizes)  # the steps are shuffled, not run from the fewest commands to the most
+
+
 def test_load_group_moves_every_box_with_the_clouds_augmentation(sim_dataroot):
     from training.data.builder import build_dataset
     from training.data.grouped import keyframe_groups

@@ -41,6 +41,8 @@ def grouped_epoch_batches(groups: Sequence[Sequence[int]], keyframes_per_step: i
     per_step = keyframes_per_step * world
     rng = np.random.default_rng((seed, epoch, 1))
     order = rng.permutation(len(groups))
+    if per_step > 1:
+        order = _similar_sizes_per_step(order, [len(g) for g in groups], per_step, rng)
     steps = []
     for start in range(0, len(order) - per_step + 1, per_step):
         step = [list(groups[g]) for g in order[start:start + per_step]]
@@ -53,6 +55,21 @@ def grouped_epoch_batches(groups: Sequence[Sequence[int]], keyframes_per_step: i
         if len(step) >= world:
             steps.append(step[rank::world])
     return steps
+
+
+def _similar_sizes_per_step(order: np.ndarray, sizes: Sequence[int], per_step: int, rng: np.random.Generator,
+                            window: int = 32) -> np.ndarray:
+    """The shuffled keyframe ``order``, rearranged so that each step's keyframes have about as many commands: within
+    windows of ``window`` steps' keyframes, sorted by command count and cut into steps, the steps then shuffled.
+    Under torchrun each rank's step waits at the gradient all-reduce for the rank with the most commands (6 to 12
+    per keyframe in the main job). The keyframes left over from the last full step stay at the end, as before."""
+    span = per_step * window
+    steps, rest = [], order[len(order) - len(order) % per_step:]
+    for start in range(0, len(order) - len(rest), span):
+        block = order[start:min(start + span, len(order) - len(rest))]
+        block = block[np.argsort([sizes[g] for g in block], kind="stable")]
+        steps += [block[i:i + per_step] for i in range(0, len(block), per_step)]
+    return np.concatenate([steps[i] for i in rng.permutation(len(steps))] + [rest]) if steps else order
 
 
 def load_group(dataset: Talk2CarDataset, indices: Sequence[int]) -> list[GroundingSample]:

@@ -162,7 +162,7 @@ def grounding_inputs(batch: dict) -> tuple[list, list[str], Optional[torch.Tenso
 def per_command(tensor: torch.Tensor, cloud_index: Optional[torch.Tensor]) -> torch.Tensor:
     """A per-cloud tensor (C, ...) -> per-command (B, ...); unchanged for an ungrouped batch. One cloud (a grouped
     batch of one keyframe, as the main job trains on each process) gives a broadcast view, whose backward is a sum
-    over the commands: ``index_select``'s backward is a scatter-add, 15 ms for a 64-channel map gathered to 10
+    over the commands: ``index_select``'s backward is a scatter-add, ~15 ms for a 64-channel map gathered to 10
     commands on 1 CPU thread. Several clouds: ``index_select``, not ``tensor[index]``, whose accumulating
     ``index_put_`` backward cost 7x as much again."""
     if cloud_index is None:

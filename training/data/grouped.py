@@ -61,7 +61,7 @@ def _similar_sizes_per_step(order: np.ndarray, sizes: Sequence[int], per_step: i
                             window: int = 32) -> np.ndarray:
     """The shuffled keyframe ``order``, rearranged so that each step's keyframes have about as many commands: within
     windows of ``window`` steps' keyframes, sorted by command count and cut into steps, the steps then shuffled.
-    Under torchrun each rank's step waits at the gradient all-reduce for the rank with the most commands (6 to 12
+    Under torchrun each rank's step waits at the gradient all-reduce for the rank with the most commands (6 to 11
     per keyframe in the main job). The keyframes left over from the last full step stay at the end, as before."""
     span = per_step * window
     steps, rest = [], order[len(order) - len(order) % per_step:]

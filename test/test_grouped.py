@@ -205,7 +205,7 @@ def test_the_ranks_of_a_step_get_keyframes_of_about_as_many_commands():
         assert np.mean(gaps) < 0.5 and max(gaps) <= 2  # random pairs: 1.9 on average
         used = [i for shard in shards for step in shard for g in step for i in g]
         assert len(used) == len(set(used)) and len({tuple(step[0]) for s in shards for step in s}) == 300
-    first, second = ([grouped_epoch_batches(groups, 1, e, seed=0, rank=0, world=2) for e in (0, 1)])
+    first, second = [grouped_epoch_batches(groups, 1, e, seed=0, rank=0, world=2) for e in (0, 1)]
     assert first != second
     sizes = [len(step[0]) for step in first]
     assert sizes != sorted(sizes)  # the steps are shuffled, not run from the fewest commands to the most

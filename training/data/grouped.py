@@ -63,13 +63,13 @@ def _similar_sizes_per_step(order: np.ndarray, sizes: Sequence[int], per_step: i
     windows of ``window`` steps' keyframes, sorted by command count and cut into steps, the steps then shuffled.
     Under torchrun each rank's step waits at the gradient all-reduce for the rank with the most commands (6 to 11
     per keyframe in the main job). The keyframes left over from the last full step stay at the end, as before."""
-    span = per_step * window
-    steps, rest = [], order[len(order) - len(order) % per_step:]
-    for start in range(0, len(order) - len(rest), span):
-        block = order[start:min(start + span, len(order) - len(rest))]
+    cut = len(order) - len(order) % per_step
+    steps = []
+    for start in range(0, cut, per_step * window):
+        block = order[start:min(start + per_step * window, cut)]
         block = block[np.argsort([sizes[g] for g in block], kind="stable")]
         steps += [block[i:i + per_step] for i in range(0, len(block), per_step)]
-    return np.concatenate([steps[i] for i in rng.permutation(len(steps))] + [rest]) if steps else order
+    return np.concatenate([steps[i] for i in rng.permutation(len(steps))] + [order[cut:]])
 
 
 def load_group(dataset: Talk2CarDataset, indices: Sequence[int]) -> list[GroundingSample]:

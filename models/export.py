@@ -45,7 +45,6 @@ The exporter needs torch, onnx and onnxscript (``.[onnx]``), plus openvino for I
 """
 from __future__ import annotations
 
-import copy
 import hashlib
 import json
 import os
@@ -56,7 +55,8 @@ from typing import Optional
 
 MANIFEST = "manifest.json"
 TOKENIZER = "tokenizer.json"
-EXPORT_VERSION = 1
+EXPORT_VERSION = 1  # the folder's interface (manifest, graph inputs and outputs): readers refuse another
+GRAPH_REVISION = 2  # how the graphs compute it (2: WSA on tokens); in the cache key, so a cache re-exports
 FORMATS = ("onnx", "openvino")
 OPSET = 18
 FRAME_INPUTS = ("voxels", "voxel_mask", "voxel_coords", "text_pooled")
@@ -124,7 +124,7 @@ def weights_hash(model_dir) -> str:
     """sha256 of a checkpoint's weights and config (the export cache key)."""
     from models.checkpoint import CONFIG_FILE, WEIGHTS_FILE
 
-    digest = hashlib.sha256(f"export-v{EXPORT_VERSION}".encode())
+    digest = hashlib.sha256(f"export-v{EXPORT_VERSION}-r{GRAPH_REVISION}".encode())
     for name in (WEIGHTS_FILE, CONFIG_FILE):
         with open(Path(model_dir) / name, "rb") as f:
             for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -211,6 +211,28 @@ def _graph_modules():
             out = out.reshape(b, hp // s, wp // s, s, s, c).permute(0, 1, 3, 2, 4, 5).reshape(b, hp, wp, c)
             return out[:, :h, :w]
 
+    class WSAGraph(nn.Module):
+        """``models.wsa.WSA`` on a fixed grid, written for the engines: the blocks run on 3D tokens (B, H*W, C)
+        (the map is taken to tokens once, at the entry), with ``WindowAttentionGraph`` for the attention. On 4D
+        (B, H, W, C) maps OpenVINO's CPU plugin took W for a channel axis and put layout copies around the residual
+        adds and LayerNorms of the first block (11 % of the lite frame graph's time)."""
+
+        def __init__(self, wsa, grid_shape):
+            super().__init__()
+            self.blocks = wsa.blocks  # norms and Mix-FFNs used as they are; their attention is not called
+            self.attentions = nn.ModuleList([WindowAttentionGraph(block.attn, grid_shape) for block in wsa.blocks])
+
+        def forward(self, x):
+            b, c, h, w = x.shape
+            tokens = x.flatten(2).transpose(1, 2)
+            for block, attention in zip(self.blocks, self.attentions):
+                u = tokens + attention(tokens.reshape(b, h, w, c)).reshape(b, h * w, c)
+                mlp = block.mlp
+                hidden = mlp.fc1(block.norm1(u))
+                hidden = mlp.conv(hidden.transpose(1, 2).reshape(b, -1, h, w)).flatten(2).transpose(1, 2)
+                tokens = block.norm2(u + mlp.fc2(torch.nn.functional.gelu(hidden)))
+            return tokens.transpose(1, 2).reshape(b, c, h, w)
+
     class FrameGraph(nn.Module):
         """Dense pillars + text vector -> head maps of MSSG (one cloud, B commands)."""
 
@@ -220,16 +242,7 @@ def _graph_modules():
             voxelizer = encoder.voxelizer
             self.pfn = encoder.pfn
             self.bev_backbone, self.fusion, self.head = model.bev_backbone, model.fusion, model.head
-            # the WSA blocks with the engine-friendly attention (same weights; the torch model is not changed)
-            self.wsa = copy.copy(model.wsa)
-            self.wsa._modules = dict(model.wsa._modules)  # (a shallow copy shares the module dict)
-            self.wsa.blocks = nn.ModuleList()
-            grid = _head_grid(model)
-            for block in model.wsa.blocks:
-                clone = copy.copy(block)
-                clone._modules = dict(block._modules)
-                clone.attn = WindowAttentionGraph(block.attn, grid)
-                self.wsa.blocks.append(clone)
+            self.wsa = WSAGraph(model.wsa, _head_grid(model))  # same weights; the torch model is not changed
             self.attributes = model.attributes  # None, or attribute grounding on painted points (exportable())
             self.rerank = getattr(model, "rerank", None)
             self.spatial_prior = getattr(model, "spatial_prior", None)
@@ -285,7 +298,7 @@ def _graph_modules():
                 maps["heatmap"] = self.rerank(maps["heatmap"], fused, text_tokens, text_mask)
             return tuple(maps[name] for name in HEAD_OUTPUTS)
 
-    return TextGraph, FrameGraph, WindowAttentionGraph
+    return TextGraph, FrameGraph, WindowAttentionGraph, WSAGraph
 
 
 def _head_grid(model) -> tuple[int, int]:
@@ -382,7 +395,7 @@ def export_model(model, config: dict, out_dir, fmt: str = "onnx", source: Option
         raise FileExistsError(f"{out_dir} exists and is not empty")
     out_dir.mkdir(parents=True, exist_ok=True)
     model = model.eval()
-    TextGraph, FrameGraph, _ = _graph_modules()
+    TextGraph, FrameGraph = _graph_modules()[:2]
     text_graph, frame_graph = TextGraph(model.text_encoder), FrameGraph(model)
     frame_inputs, text_inputs = _example_inputs(model)
     with torch.no_grad():  # two commands on the cloud, so the command axis is not taken for a broadcast 1
@@ -424,6 +437,7 @@ def export_model(model, config: dict, out_dir, fmt: str = "onnx", source: Option
     text_channels, point_features = int(pooled.shape[1]), int(frame_inputs["voxels"].shape[2])
     manifest = {
         "export_version": EXPORT_VERSION,
+        "graph_revision": GRAPH_REVISION,
         "format": fmt,
         "graphs": {
             "text": {"file": f"text.{suffix}", "run": "once per command",

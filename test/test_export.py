@@ -262,6 +262,30 @@ def test_window_attention_is_one_fused_kernel_on_openvino(commands, tmp_path):
         np.testing.assert_allclose(compiled(x.numpy())[0], attn(x).numpy(), rtol=0, atol=1e-5)
 
 
+@pytest.mark.parametrize("commands", [1, 3])
+def test_the_engine_wsa_on_tokens_equals_the_torch_wsa(commands, tmp_path):
+    """The frame graph's WSA (3D tokens, the engine attention) equals ``models.wsa.WSA`` on both engines, on a grid
+    the windows pad on both axes, with a full Mix-FFN conv."""
+    import onnxruntime
+    import openvino as ov
+
+    from models.export import _graph_modules, _onnx_export
+    from models.wsa import WSA
+
+    torch.manual_seed(0)
+    wsa = WSA(32, num_blocks=2, num_heads=2, window_size=8, mlp_conv="full").eval()
+    graph = _graph_modules()[3](wsa, (20, 13)).eval()
+    x = torch.randn(commands, 32, 20, 13)
+    _onnx_export(graph, (x,), ["x"], ["y"], {}, tmp_path / "wsa.onnx")
+    with torch.no_grad():
+        expected = wsa(x).numpy()
+    session = onnxruntime.InferenceSession(str(tmp_path / "wsa.onnx"), providers=["CPUExecutionProvider"])
+    np.testing.assert_allclose(session.run(None, {"x": x.numpy()})[0], expected, rtol=0, atol=1e-5)
+    compiled = ov.Core().compile_model(ov.convert_model(str(tmp_path / "wsa.onnx")), "CPU",
+                                       {"INFERENCE_PRECISION_HINT": "f32"})
+    np.testing.assert_allclose(compiled(x.numpy())[0], expected, rtol=0, atol=1e-5)
+
+
 def test_text_graph_and_tokenizer_equal_torch(backends):
     torch_backend = backends["torch"]
     long_command = "drive up to the " + "very " * 80 + "red car"  # truncated to max_length tokens

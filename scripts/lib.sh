@@ -1,6 +1,21 @@
 # Shared by the reproduce scripts (sourced, not run): resumable training and evaluation steps, and the cost print.
-# Expects D (dataroot), OUT (output folder) and PY (python) to be set; PROCESSES (default 1) trains on that many
-# torchrun processes (gloo over loopback, this job's threads shared among them), as the main job does.
+# Expects D (dataroot), OUT (output folder) and PY (python) to be set, and MAIN (the main job's folder) for
+# main_schedule; PROCESSES (default 1) trains on that many torchrun processes (gloo over loopback, this job's threads
+# shared among them), as the main job does.
+
+main_schedule() {  # sets STEPS and PROCESSES from MAIN/schedule.json (what the main job chose here) unless set
+  if [ -z "${STEPS:-}" ] || [ -z "${PROCESSES:-}" ]; then
+    [ -f "$MAIN/schedule.json" ] || { echo "error: $MAIN/schedule.json is missing: run bash scripts/quickstart.sh" \
+      "first, or set STEPS and PROCESSES" >&2; exit 2; }
+  fi
+  STEPS="${STEPS:-$(_schedule_key steps '')}"
+  PROCESSES="${PROCESSES:-$(_schedule_key processes 1)}"
+}
+
+_schedule_key() {  # _schedule_key KEY DEFAULT: a key of the main job's schedule.json
+  "$PY" -c 'import json, sys; print(json.load(open(sys.argv[1])).get(sys.argv[2], sys.argv[3]))' \
+    "$MAIN/schedule.json" "$1" "$2"
+}
 
 train() {  # train NAME CONFIG [args...]: one run into $OUT/NAME, skipped when it finished (resumes a killed one)
   local name=$1 config=$2; shift 2

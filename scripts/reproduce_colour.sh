@@ -1,54 +1,60 @@
 #!/usr/bin/env bash
 # The colour analysis ("Colour and the camera branch" in the README and docs/EXPERIMENTS.md: the paper's recipe,
-# mssg_sim and mssg_img_sim, on their own schedules), after scripts/reproduce_comparison.sh (it reuses that
-# script's held-out dataroot OUT/heldout; its own runs go to OUT/colour):
-#   bash scripts/reproduce_colour.sh          # D=runs/quickstart/sim OUT=runs/comparison
-# Trains mssg_sim, mssg_img_sim, detector_img_sim and the variants of mssg_img_sim.yaml (resumable), evaluates each on
-# the held-out dataroot with its predictions, and writes OUT/colour/colour.md: the AP table with the paired
-# differences against MSSG and the `color` tag (mssg_img_sim and its train.seed=1 run form one row, mean ± std), the
-# split of the colour commands by whether their first colour word names the target, and where the predictions land.
-# Prints steps, CPU time and steps/s.
+# mssg_sim, against mssg_img_sim and its variants), after scripts/reproduce_comparison.sh, on its schedule:
+#   bash scripts/reproduce_colour.sh          # D=runs/quickstart/sim MAIN=runs/quickstart OUT=runs/comparison
+# Every run trains STEPS optimizer steps on PROCESSES processes, read from MAIN/schedule.json unless set, as in the
+# comparison, whose held-out dataroot (OUT/heldout) and mssg_sim run (OUT/mssg_sim, the reference row) it reuses;
+# its own runs go to OUT/colour. Trains mssg_img_sim, detector_img_sim and the variants of mssg_img_sim.yaml
+# (resumable), evaluates each on the held-out dataroot with its predictions, and writes OUT/colour/colour.md: the AP
+# table with the paired differences against MSSG and the `color` tag (mssg_img_sim and its train.seed=1 run form one
+# row, mean ± std), the split of the colour commands by whether their first colour word names the target, and where
+# the predictions land. Prints steps, CPU time and steps/s.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 D="${D:-runs/quickstart/sim}"
+MAIN="${MAIN:-runs/quickstart}"
 OUT="${OUT:-runs/comparison}"
 PY="${PY:-.venv/bin/python}"
 export HF_HUB_OFFLINE=1
-HELDOUT="$OUT/heldout"
-[ -e "$HELDOUT/talk2car/val_commands.json" ] || { echo "error: $HELDOUT is missing: run" \
-  "bash scripts/reproduce_comparison.sh first" >&2; exit 2; }
-OUT="$OUT/colour"
+HELDOUT="$OUT/heldout" MSSG="$OUT/mssg_sim"
+for need in "$HELDOUT/talk2car/val_commands.json" "$MSSG/heldout_predictions.json"; do
+  [ -e "$need" ] || { echo "error: $need is missing: run bash scripts/reproduce_comparison.sh first" >&2; exit 2; }
+done
 source scripts/lib.sh
+main_schedule
+OUT="$OUT/colour"
 mkdir -p "$OUT"
-train mssg_sim mssg_sim.yaml
-train mssg_img_sim mssg_img_sim.yaml
-train det_img_sim detector_img_sim.yaml
+echo "[colour] every run: $STEPS steps on $PROCESSES process(es), dataroot $D, into $OUT"
+scheduled() { train "$@" --set train.steps="$STEPS"; }  # scheduled NAME CONFIG [args...]: on the main job's steps
+scheduled mssg_img_sim mssg_img_sim.yaml
+scheduled det_img_sim detector_img_sim.yaml
 
 PAPER_BRANCH=(--set model.image_lifting.rgb=false --set model.attributes=null)   # the paper's camera branch alone
-train colour_img_seed1 mssg_img_sim.yaml --set train.seed=1                        # a second training seed
-train colour_img_no_pixels mssg_img_sim.yaml --set model.image_lifting.rgb=false
-train colour_paper_branch mssg_img_sim.yaml "${PAPER_BRANCH[@]}"
-train colour_paper_branch_lr3 mssg_img_sim.yaml "${PAPER_BRANCH[@]}" --set train.lr_scale.image_branch=3
-train colour_paper_branch_det_image mssg_img_sim.yaml "${PAPER_BRANCH[@]}" \
+scheduled colour_img_seed1 mssg_img_sim.yaml --set train.seed=1                    # a second training seed
+scheduled colour_img_no_pixels mssg_img_sim.yaml --set model.image_lifting.rgb=false
+scheduled colour_paper_branch mssg_img_sim.yaml "${PAPER_BRANCH[@]}"
+scheduled colour_paper_branch_lr3 mssg_img_sim.yaml "${PAPER_BRANCH[@]}" --set train.lr_scale.image_branch=3
+scheduled colour_paper_branch_det_image mssg_img_sim.yaml "${PAPER_BRANCH[@]}" \
   --init-from "$OUT/det_img_sim/model" --init-only image_branch
-RUNS=(mssg_sim mssg_img_sim colour_img_seed1 colour_img_no_pixels colour_paper_branch colour_paper_branch_lr3
+RUNS=(mssg_img_sim colour_img_seed1 colour_img_no_pixels colour_paper_branch colour_paper_branch_lr3
       colour_paper_branch_det_image)
 for run in "${RUNS[@]}"; do
   evaluate "$run" heldout "$HELDOUT"
 done
+RUNS=("$MSSG" "${RUNS[@]/#/$OUT/}")  # the comparison's mssg_sim first: the paired differences are against it
 {
-  "$PY" -m training.report --runs "${RUNS[@]/#/$OUT/}" --eval val.json heldout.json --tag color
+  "$PY" -m training.report --runs "${RUNS[@]}" --eval val.json heldout.json --tag color
   echo
   echo "## The colour commands of the held-out dataroot, by what their first colour word names"
   echo
   "$PY" -m training.report colours --dataroot "$HELDOUT" --eval heldout.json \
-    --runs "$OUT/mssg_sim" "$OUT/mssg_img_sim" "$OUT/colour_img_seed1"
+    --runs "$MSSG" "$OUT/mssg_img_sim" "$OUT/colour_img_seed1"
   echo
   echo "## Where the prediction lands (held-out colour commands)"
   echo
   "$PY" -m training.report landing --dataroot "$HELDOUT" --predictions heldout_predictions.json --tag color \
-    --runs "$OUT/mssg_sim" "$OUT/colour_paper_branch" "$OUT/mssg_img_sim"
+    --runs "$MSSG" "$OUT/colour_paper_branch" "$OUT/mssg_img_sim"
 } > "$OUT/colour.md"
 cat "$OUT/colour.md"
-print_cost "${RUNS[@]/#/$OUT/}"
+print_cost "${RUNS[@]:1}"

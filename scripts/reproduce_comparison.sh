@@ -34,16 +34,7 @@ export HF_HUB_OFFLINE=1
 source scripts/lib.sh   # train, evaluate, print_cost, and the CPU-time print at exit
 mkdir -p "$OUT"
 
-schedule_key() {  # schedule_key KEY DEFAULT: a key of the main job's schedule.json
-  "$PY" -c 'import json, sys; print(json.load(open(sys.argv[1])).get(sys.argv[2], sys.argv[3]))' \
-    "$MAIN/schedule.json" "$1" "$2"
-}
-if [ -z "${STEPS:-}" ] || [ -z "${PROCESSES:-}" ]; then
-  [ -f "$MAIN/schedule.json" ] || { echo "error: $MAIN/schedule.json is missing: run bash scripts/quickstart.sh" \
-    "first, or set STEPS and PROCESSES" >&2; exit 2; }
-fi
-STEPS="${STEPS:-$(schedule_key steps '')}"
-PROCESSES="${PROCESSES:-$(schedule_key processes 1)}"
+main_schedule
 echo "[comparison] every run: $STEPS steps on $PROCESSES process(es), dataroot $D, into $OUT"
 
 HELDOUT="$OUT/heldout"

@@ -1,6 +1,7 @@
-"""scripts/reproduce_comparison.sh's plan, run against a recording stand-in for python (PY=...): every run trains the
-main job's schedule (steps and processes from its schedule.json), the main job's own run is a row without being
-trained twice, a killed run resumes, and a rerun of a finished comparison trains nothing.
+"""scripts/reproduce_comparison.sh's plan (and reproduce_colour.sh's after it), run against a recording stand-in for
+python (PY=...): every run trains the main job's schedule (steps and processes from its schedule.json), the main job's
+own run is a row without being trained twice, a killed run resumes, and a rerun of a finished comparison trains
+nothing.
 
 The stand-in writes the files each tool would write (empty JSON objects, a model folder) and logs its arguments;
 ``python -c`` snippets run on the real interpreter, so the script's own schedule and config checks are exercised.
@@ -136,3 +137,30 @@ def test_without_a_main_job_it_says_what_to_run(tmp_path):
     (Path(env["MAIN"]) / "schedule.json").unlink()
     done, calls = _run(env)
     assert done.returncode == 2 and "run bash scripts/quickstart.sh" in done.stderr and not calls
+
+
+COLOUR = ROOT / "scripts" / "reproduce_colour.sh"
+
+
+def test_the_colour_analysis_trains_the_comparisons_schedule_and_reuses_its_mssg_run(tmp_path):
+    env = _setup(tmp_path)
+    done = subprocess.run(["bash", str(COLOUR)], env=env, cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 2 and "run bash scripts/reproduce_comparison.sh first" in done.stderr
+    done, _ = _run(env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    log = Path(env["FAKE_LOG"])
+    log.unlink()
+    done = subprocess.run(["bash", str(COLOUR)], env=env, cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    calls = [json.loads(line) for line in log.read_text().splitlines()]
+    trained = _trained(calls)
+    assert {"mssg_img_sim", "det_img_sim", "colour_img_seed1", "colour_img_no_pixels", "colour_paper_branch",
+            "colour_paper_branch_lr3", "colour_paper_branch_det_image"} == set(trained)   # not mssg_sim again
+    for name, call in trained.items():
+        argv = call["argv"]
+        assert argv[:4] == ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2"], name
+        assert "train.steps=17" in argv and argv[argv.index("--out") + 1].endswith(f"out/colour/{name}"), name
+    report = next(c["argv"] for c in calls if "training.report" in c["argv"] and "--tag" in c["argv"]
+                  and "landing" not in c["argv"])
+    runs = report[report.index("--runs") + 1:report.index("--eval")]
+    assert runs[0].endswith("out/mssg_sim") and runs[1].endswith("out/colour/mssg_img_sim")  # the paired reference

@@ -36,6 +36,10 @@ mkdir -p "$OUT"
 
 main_schedule
 echo "[comparison] every run: $STEPS steps on $PROCESSES process(es), dataroot $D, into $OUT"
+# ms/frame comes last and needs the real nuScenes sweep: say now, not after hours of training, when it is not found
+"$PY" -c 'from training.benchmark import samples_dir; samples_dir()' 2>/dev/null || {
+  echo "error: the benchmark's real sweep is not found (../shared/data/nuscenes_samples beside the repository," \
+    "or set LIDAR_GROUNDING_SAMPLES)" >&2; exit 2; }
 
 HELDOUT="$OUT/heldout"
 [ -f "$HELDOUT/talk2car/val_commands.json" ] || "$PY" -m training.sim --out "$HELDOUT" --seed 11 --train 4 --val 2000 -q

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from training.benchmark import SWEEP
 from training.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,8 +68,12 @@ def _setup(tmp_path: Path, steps: int = 17, processes: int = 2, main_steps: int 
         main_config["model"].pop("spatial_prior")
     (main / "mssg" / "config.json").write_text(json.dumps(main_config))
     (main / "mssg" / "done").write_text("")
+    samples = tmp_path / "samples"  # the benchmark's sweep, as the script checks for it before training
+    samples.mkdir()
+    (samples / SWEEP).write_bytes(b"")
     env = {**os.environ, "PY": str(fake), "MAIN": str(main), "D": str(main / "sim"), "OUT": str(tmp_path / "out"),
-           "FAKE_LOG": str(tmp_path / "log.jsonl"), "OMP_NUM_THREADS": "4", "SEEDS": "1", "LONG": "0"}
+           "FAKE_LOG": str(tmp_path / "log.jsonl"), "OMP_NUM_THREADS": "4", "SEEDS": "1", "LONG": "0",
+           "LIDAR_GROUNDING_SAMPLES": str(samples)}
     return env
 
 
@@ -130,6 +135,11 @@ def test_a_main_job_of_another_schedule_or_recipe_is_trained_as_its_own_row(tmp_
     assert done.returncode == 0, done.stderr[-2000:]
     assert "train.steps=17" in _trained(calls)["mssg_paint_sim"]["argv"]
     assert not (tmp_path / "out" / "mssg_paint_sim").is_symlink()
+
+
+def test_without_the_benchmarks_sweep_it_says_so_before_training(tmp_path):
+    done, calls = _run(_setup(tmp_path), LIDAR_GROUNDING_SAMPLES=str(tmp_path / "nowhere"))
+    assert done.returncode == 2 and "real sweep is not found" in done.stderr and not calls
 
 
 def test_without_a_main_job_it_says_what_to_run(tmp_path):

@@ -151,3 +151,29 @@ def test_train_rewording_words_a_share_of_the_train_commands_again(sim_dataroot,
         build_dataset({"data": {"dataroot": str(bare), "train_rewording": {}}}, "train")
     with pytest.raises(ValueError, match="data.train_rewording"):
         build_dataset({"data": {"dataroot": str(sim_dataroot), "train_rewording": {"fraction": 0.5}}}, "train")
+
+
+def test_unknown_names_and_a_list_of_rewordings(sim_dataroot):
+    """The unknown-names grammar names every object with an everyday noun that no other grammar uses (the frame and
+    modifiers of the training grammar kept); a list in data.train_rewording applies each entry in order, exactly as
+    calling reword_share once per entry."""
+    from training.data.builder import build_dataset
+    from training.data.talk2car import load_commands
+    from training.sim.reword import reword_share
+    from training.sim.wording import EVERYDAY_NOUNS, UNKNOWN_NAMES
+
+    others = {w for name, g in GRAMMARS.items() if name != "unknown_names"
+              for names in g.nouns.values() for n in names for w in n.split()}
+    assert not set(EVERYDAY_NOUNS) & others and "unknown_names" in TRAINING_GRAMMARS
+    assert set(UNKNOWN_NAMES.nouns) == set(TRAIN.nouns) and UNKNOWN_NAMES.templates == TRAIN.templates
+    specs = [{"grammar": "unknown_names", "share": 0.3, "seed": 5}, {"grammar": "paraphrase", "share": 0.5, "seed": 0}]
+    mixed = build_dataset({"data": {"dataroot": str(sim_dataroot), "train_rewording": specs}}, "train").commands
+    programs = json.loads((sim_dataroot / "sim" / "meta.json").read_text())["commands"]
+    expected = load_commands(sim_dataroot / "talk2car" / "train_commands.json")
+    for spec in specs:
+        expected = reword_share(expected, programs, **spec)
+    assert [c.command for c in mixed] == [c.command for c in expected]
+    named = [c for c in mixed if any(f" {n}" in c.command.lower() for n in EVERYDAY_NOUNS)]
+    assert 0 < len(named) < len(mixed)
+    with pytest.raises(ValueError, match="data.train_rewording"):
+        build_dataset({"data": {"dataroot": str(sim_dataroot), "train_rewording": [specs[0], "paraphrase"]}}, "train")

@@ -22,7 +22,8 @@ load is the slow part).
       paint_points: false           # append CAM_FRONT's r, g, b to each point (models.inputs.paint_points)
       dev_fraction: 0               # > 0: hold out this share of the train file's scenes as split "dev"
       train_rewording: null         # simulated dataroots: {grammar: paraphrase, share: 0.5, seed: 0} words that
-                                    # share of the train commands again by a second training grammar (sim/meta.json)
+                                    # share of the train commands again by a second training grammar (sim/meta.json);
+                                    # a list of such mappings applies each in order
 
 The dev split is how checkpoints are selected without touching val (the split the paper reports). With
 ``data.dev_fraction`` f > 0, ``split("dev")`` is the commands of the train command file on round(f x scenes)
@@ -100,17 +101,24 @@ class Talk2CarNuScenes:
                 [c for c, s in zip(commands, scenes) if s in dev])
 
     def reworded(self, commands: list) -> list:
-        """``data.train_rewording`` on the train commands (``training.sim.reword.reword_share``)."""
+        """``data.train_rewording`` on the train commands (``training.sim.reword.reword_share``): one mapping of
+        grammar, share, seed, or a list of them applied in order (a later one may word a command again)."""
         from training.metrics import load_json
         from training.sim.reword import reword_share
 
         spec = self.data_cfg["train_rewording"]
-        if not isinstance(spec, dict) or set(spec) - {"grammar", "share", "seed"}:
-            raise ValueError(f"data.train_rewording must be a mapping of grammar, share, seed, got {spec!r}")
+        specs = spec if isinstance(spec, list) else [spec]
+        for one in specs:
+            if not isinstance(one, dict) or set(one) - {"grammar", "share", "seed"}:
+                raise ValueError("data.train_rewording must be a mapping of grammar, share, seed (or a list of them), "
+                                 f"got {spec!r}")
         sidecar = self.root / "sim" / "meta.json"
         if not sidecar.is_file():
             raise FileNotFoundError(f"{sidecar} is missing: data.train_rewording needs a simulated dataroot")
-        return reword_share(commands, load_json(sidecar, "simulator sidecar")["commands"], **spec)
+        programs = load_json(sidecar, "simulator sidecar")["commands"]
+        for one in specs:
+            commands = reword_share(commands, programs, **one)
+        return commands
 
     def split(self, name: str, commands: str | Path | None = None, augment: bool = False) -> Talk2CarDataset:
         """``train``, ``val``, ``test`` (DATAROOT/talk2car/NAME_commands.json or data.NAME_commands), or ``dev``

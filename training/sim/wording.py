@@ -6,7 +6,7 @@ writes. ``HELDOUT`` says the same programs with other templates, other synonyms 
 and ordinal after the noun, modifiers in random order): ``python -m training.sim.reword`` re-words a split with
 it, so AP on it against AP on the original wording measures how grounding holds when the words change and the
 targets do not (issue 14's held-out wording bar). ``PARAPHRASE`` is a second training grammar with its own words
-(and typos), for train-time wording diversity.
+(and typos), for train-time wording diversity; ``UNKNOWN_NAMES`` the training grammar with names that tell nothing.
 """
 from __future__ import annotations
 
@@ -253,7 +253,17 @@ PARAPHRASE = Grammar(
     not_imperative=NOT_IMPERATIVE + ("we ", "do not "),
     typo_prob=0.02,
 )
-GRAMMARS = {"train": TRAIN, "paraphrase": PARAPHRASE, "heldout": HELDOUT}
+# Everyday nouns that no grammar uses as a name. ``UNKNOWN_NAMES`` is the training grammar with every object (and
+# anchor) named by one of them: commands whose name tells nothing, so a model learns to fall back on the other words
+# (colour, side, distance) when a name is new, instead of following it to another class ("Unknown names in
+# training", docs/EXPERIMENTS.md).
+EVERYDAY_NOUNS = ["teapot", "violin", "pillow", "lantern", "cabbage", "kettle", "saxophone", "umbrella", "pumpkin",
+                  "candle", "sofa", "harp", "blanket", "cactus", "ladle", "mirror", "trumpet", "basket", "wardrobe",
+                  "pineapple", "doorknob", "carpet", "banjo", "feather", "spoon", "compass", "hammock", "bucket",
+                  "cushion", "walnut", "thimble", "curtain", "accordion", "onion", "teacup", "chandelier", "broom",
+                  "notebook", "tuba", "pebble"]
+UNKNOWN_NAMES = replace(TRAIN, nouns={noun: EVERYDAY_NOUNS for noun in TRAIN.nouns})
+GRAMMARS = {"train": TRAIN, "paraphrase": PARAPHRASE, "heldout": HELDOUT, "unknown_names": UNKNOWN_NAMES}
 # The slots of a grammar in three parts, to see which part of a new wording costs accuracy (``reword --parts``):
 # the object's name, the phrases that pick it out among others, and the sentence around the noun phrase.
 PARTS = {
@@ -262,7 +272,7 @@ PARTS = {
                   "ordinal_after", "shuffle_after"),
     "frame": ("templates", "request_prefixes", "prefixes", "suffixes", "not_imperative", "typo_prob"),
 }
-TRAINING_GRAMMARS = ("train", "paraphrase")   # HELDOUT is for evaluation only
+TRAINING_GRAMMARS = ("train", "paraphrase", "unknown_names")   # HELDOUT is for evaluation only
 DEFAULT_WORDING = ("train",)                  # the simulator's wording unless told otherwise (val's always)
 
 

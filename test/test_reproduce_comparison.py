@@ -19,6 +19,7 @@ from training.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "reproduce_comparison.sh"
+COLOUR = ROOT / "scripts" / "reproduce_colour.sh"
 
 FAKE_PYTHON = r'''#!{python}
 import json, os, subprocess, sys
@@ -77,10 +78,11 @@ def _setup(tmp_path: Path, steps: int = 17, processes: int = 2, main_steps: int 
     return env
 
 
-def _run(env: dict, **extra) -> list[dict]:
+def _run(env: dict, script: Path = SCRIPT, **extra) -> tuple:
+    """(the finished process, the stand-in's logged calls) of one run of ``script``."""
     log = Path(env["FAKE_LOG"])
     log.unlink(missing_ok=True)
-    done = subprocess.run(["bash", str(SCRIPT)], env={**env, **extra}, cwd=ROOT, capture_output=True, text=True)
+    done = subprocess.run(["bash", str(script)], env={**env, **extra}, cwd=ROOT, capture_output=True, text=True)
     calls = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
     return done, calls
 
@@ -149,20 +151,14 @@ def test_without_a_main_job_it_says_what_to_run(tmp_path):
     assert done.returncode == 2 and "run bash scripts/quickstart.sh" in done.stderr and not calls
 
 
-COLOUR = ROOT / "scripts" / "reproduce_colour.sh"
-
-
 def test_the_colour_analysis_trains_the_comparisons_schedule_and_reuses_its_mssg_run(tmp_path):
     env = _setup(tmp_path)
-    done = subprocess.run(["bash", str(COLOUR)], env=env, cwd=ROOT, capture_output=True, text=True)
+    done, _ = _run(env, COLOUR)
     assert done.returncode == 2 and "run bash scripts/reproduce_comparison.sh first" in done.stderr
     done, _ = _run(env)
     assert done.returncode == 0, done.stderr[-2000:]
-    log = Path(env["FAKE_LOG"])
-    log.unlink()
-    done = subprocess.run(["bash", str(COLOUR)], env=env, cwd=ROOT, capture_output=True, text=True)
+    done, calls = _run(env, COLOUR)
     assert done.returncode == 0, done.stderr[-2000:]
-    calls = [json.loads(line) for line in log.read_text().splitlines()]
     trained = _trained(calls)
     assert {"mssg_img_sim", "det_img_sim", "colour_img_seed1", "colour_img_no_pixels", "colour_paper_branch",
             "colour_paper_branch_lr3", "colour_paper_branch_det_image"} == set(trained)   # not mssg_sim again

@@ -289,8 +289,7 @@ class ExportedBackend:
 
         from models.inputs import grounding_inputs
 
-        if batch.get("images") is not None:
-            pass  # exported graphs have no image branch (models.export refuses such checkpoints)
+        # a batch's images are not read: exported graphs have no image branch (models.export refuses such checkpoints)
         points, commands, cloud_index = grounding_inputs(batch)
         pooled = _numpy(text.pooled, np.float32)
         words = "text_tokens" in self.manifest["graphs"]["frame"]["inputs"]  # model.fusion.word_attention

@@ -254,9 +254,10 @@ PARAPHRASE = Grammar(
     typo_prob=0.02,
 )
 # Everyday nouns that no grammar uses as a name. ``UNKNOWN_NAMES`` is the training grammar with every object (and
-# anchor) named by one of them: commands whose name tells nothing, so a model learns to fall back on the other words
-# (colour, side, distance) when a name is new, instead of following it to another class ("Unknown names in
-# training", docs/EXPERIMENTS.md).
+# anchor) named by one of them: commands whose name tells nothing, meant to teach a model to fall back on the other
+# words (colour, side, distance) when a name is new. Measured, it does not hold: +1.9 on the dev words at the main
+# job's schedule, -1.9 on the long one, where unseen names for people fall ("Unknown names in training",
+# docs/EXPERIMENTS.md); no config uses it.
 EVERYDAY_NOUNS = ["teapot", "violin", "pillow", "lantern", "cabbage", "kettle", "saxophone", "umbrella", "pumpkin",
                   "candle", "sofa", "harp", "blanket", "cactus", "ladle", "mirror", "trumpet", "basket", "wardrobe",
                   "pineapple", "doorknob", "carpet", "banjo", "feather", "spoon", "compass", "hammock", "bucket",

@@ -86,7 +86,8 @@ class _Harness:
 
         self.rclpy = rclpy
         self.context = rclpy.Context()
-        rclpy.init(context=self.context)
+        # no arguments: rcl would read this CLI's --param NAME:=VALUE (the node's parameters) as remap rules
+        rclpy.init(args=[], context=self.context)
         self.node = rclpy.create_node("grounder_benchmark", context=self.context)
         R = self.types = messages.rclpy_types()
         self.points = self.node.create_publisher(R.PointCloud2, "/bench/points", SENSOR_QOS)

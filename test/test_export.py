@@ -11,6 +11,7 @@ on painted points).
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -25,7 +26,7 @@ pytest.importorskip("onnxscript")
 
 from models.backends import OnnxRuntimeBackend, OpenVINOBackend, TorchBackend, load_backend  # noqa: E402
 from models.export import (ExportError, cache_folder, cached_export, convert_to_openvino, exportable,  # noqa: E402
-                           read_manifest)
+                           is_exported, read_manifest)
 from models.inputs import GroundingSample, collate, collate_grouped  # noqa: E402
 from models.text_encoders import TextFeatures  # noqa: E402
 
@@ -350,6 +351,29 @@ def test_core_grounds_with_each_backend_and_reuses_the_export_cache(trained, exp
     for name in ("onnxruntime", "openvino"):
         np.testing.assert_allclose(results[name].box, results["torch"].box, atol=1e-3)
         assert abs(results[name].score - results["torch"].score) < 1e-4
+
+
+def test_the_cache_exports_in_a_child_process_and_its_errors_reach_the_caller(trained, tmp_path):
+    """A node that exports on start keeps only what serving needs: the exporter's packages (and its graphs) stay
+    in a child. A checkpoint that cannot load fails in the caller with the error load_model gives."""
+    from models.checkpoint import load_model
+
+    copy, broken = tmp_path / "model", tmp_path / "broken"
+    shutil.copytree(trained[0], copy)
+    shutil.copytree(trained[0], broken)
+    child = ("import sys; from models.export import cached_export; cached_export(sys.argv[1], 'onnx'); "
+             "print(sorted({'onnx', 'onnxscript', 'torch.onnx'} & set(sys.modules)))")
+    out = subprocess.run([sys.executable, "-c", child, str(copy)], capture_output=True, text=True, timeout=300,
+                         cwd=REPO, env=dict(os.environ, PYTHONPATH=str(REPO)))
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]"
+    assert is_exported(cache_folder(copy, "onnx"))
+    (broken / "model.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(ValueError, match="not a readable safetensors file"):
+        load_model(broken)
+    with pytest.raises(ValueError, match="not a readable safetensors file"):
+        cached_export(broken, "onnx")
+    assert not cache_folder(broken, "onnx").exists()
 
 
 def test_exported_runtime_needs_no_spconv_transformers_or_training(exported, nuscenes_samples_dir):

@@ -16,6 +16,8 @@ def _phrases(grammar):
     for field in ("sides", "ordinals", "sizes", "sizes_people", "relations", "templates", "nouns"):
         for values in getattr(grammar, field).values():
             out |= set(values)
+    for values in (grammar.ordinals_after or {}).values():
+        out |= set(values)
     return out | set(grammar.far) | set(grammar.clothing) | set(grammar.vehicle_colour or [])
 
 
@@ -62,6 +64,19 @@ def test_heldout_words_keep_the_program_and_put_the_relation_last():
         assert any(n in target for n in HELDOUT.nouns["car"]) and any(n in anchor_part for n in HELDOUT.nouns["bus"])
     text = word(program, rng, HELDOUT)
     assert text != word(program, np.random.default_rng(0), TRAIN)
+
+
+def test_the_paraphrase_grammar_puts_a_share_of_its_ordinals_after_the_noun():
+    """The held-out grammar's ordinal follows the noun; the paraphrase grammar trains that order with its own
+    phrases (half the time), the training grammar never."""
+    rng = np.random.default_rng(0)
+    program = Program("car", ordinal=2)
+    for grammar, low, high in ((PARAPHRASE, 70, 130), (TRAIN, 0, 0), (HELDOUT, 200, 200)):
+        phrases = [noun_phrase(program, rng, grammar) for _ in range(200)]
+        after = grammar.ordinals_after or grammar.ordinals
+        n_after = sum(any(p.endswith(" " + o) for o in after[2]) for p in phrases)
+        n_before = sum(p.split(" ")[1] in ("second",) for p in phrases)
+        assert low <= n_after <= high and n_after + n_before == 200, (grammar, n_after, n_before)
 
 
 def test_reword_cli_keeps_tokens_and_targets(sim_dataroot, tmp_path):

@@ -107,7 +107,8 @@ class Grammar:
     prefixes: list
     suffixes: list
     vehicle_colour: Optional[list] = None   # None: the colour word before the noun; else phrases after it
-    ordinal_after: bool = False             # "the car that is second closest" instead of "the second car"
+    ordinal_after: float = 0.0              # share of ordinals after the noun: "the car that is second closest"
+    ordinals_after: Optional[dict] = None   # their phrases, when they differ from ``ordinals`` (which come before)
     shuffle_after: bool = False             # the modifiers after the noun (but the relation) in random order
     not_imperative: tuple = NOT_IMPERATIVE  # template starts that rule out "can you" in front
     typo_prob: float = 0.0                  # per word: one letter swapped, dropped or doubled (see :func:`typo`)
@@ -182,13 +183,14 @@ HELDOUT = Grammar(
     prefixes=["", "", "", "", "listen, ", "right, ", "so ", "um, ", "well, "],
     suffixes=["", "", ".", "!", " if you can.", " thank you.", " quickly.", " as soon as possible.", " for me."],
     vehicle_colour=["that is {c}", "painted {c}", "coloured {c}", "which is {c}", "with {c} paint"],
-    ordinal_after=True,
+    ordinal_after=1.0,
     shuffle_after=True,
     not_imperative=NOT_IMPERATIVE + ("i'd ", "we ", "see ", "there "),
 )
 # A second training grammar (issue 14's train-time wording diversity): its own synonyms and templates, a vehicle's
-# colour after the noun, modifiers in random order, and typos. It shares no phrase with HELDOUT (tested), so
-# the held-out wording stays unseen; mixed with TRAIN by ``python -m training.sim --train-wording train paraphrase``.
+# colour after the noun, half its ordinals after it ("second in line"), modifiers in random order, and typos. It
+# shares no phrase with HELDOUT (tested), so the held-out wording stays unseen; mixed with TRAIN by ``python -m
+# training.sim --train-wording train paraphrase``.
 PARAPHRASE = Grammar(
     nouns={
         "car": ["car", "sedan", "station wagon", "coupe", "suv", "estate car"],
@@ -214,6 +216,10 @@ PARAPHRASE = Grammar(
     },
     far=["quite far ahead", "far off", "some distance away", "far in front", "down the road"],
     ordinals={1: ["closest", "nearest", "first"], 2: ["second", "second nearest"], 3: ["third", "third nearest"]},
+    ordinal_after=0.5,
+    ordinals_after={1: ["nearest us", "which is the closest", "that comes first"],
+                    2: ["second in line", "which is second nearest", "that comes second"],
+                    3: ["third in line", "which is third nearest", "that comes third"]},
     sizes={"big": ["big", "large", "enormous", "oversized"], "small": ["small", "little", "compact", "mini"]},
     sizes_people={"big": ["tall", "big", "grown"], "small": ["little", "short", "small"]},
     relations={
@@ -270,7 +276,7 @@ GRAMMARS = {"train": TRAIN, "paraphrase": PARAPHRASE, "heldout": HELDOUT, "unkno
 PARTS = {
     "nouns": ("nouns",),
     "modifiers": ("sides", "far", "ordinals", "sizes", "sizes_people", "relations", "clothing", "vehicle_colour",
-                  "ordinal_after", "shuffle_after"),
+                  "ordinal_after", "ordinals_after", "shuffle_after"),
     "frame": ("templates", "request_prefixes", "prefixes", "suffixes", "not_imperative", "typo_prob"),
 }
 TRAINING_GRAMMARS = ("train", "paraphrase", "unknown_names")   # HELDOUT is for evaluation only
@@ -290,7 +296,9 @@ def noun_phrase(p, rng: np.random.Generator, grammar: Grammar = TRAIN, determine
     noun = pick(grammar.nouns[p.noun])
     pre, post = [], []
     if p.ordinal is not None:
-        (post if grammar.ordinal_after else pre).append(pick(grammar.ordinals[p.ordinal]))
+        after = grammar.ordinal_after >= 1 or (grammar.ordinal_after > 0 and rng.random() < grammar.ordinal_after)
+        phrases = (grammar.ordinals_after or grammar.ordinals) if after else grammar.ordinals
+        (post if after else pre).append(pick(phrases[p.ordinal]))
     if p.size is not None:
         pre.append(pick(grammar.sizes_people[p.size] if p.noun in PEOPLE else grammar.sizes[p.size]))
     if p.colour is not None:

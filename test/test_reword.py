@@ -75,7 +75,7 @@ def test_the_paraphrase_grammar_puts_a_share_of_its_ordinals_after_the_noun():
         phrases = [noun_phrase(program, rng, grammar) for _ in range(200)]
         after = grammar.ordinals_after or grammar.ordinals
         n_after = sum(any(p.endswith(" " + o) for o in after[2]) for p in phrases)
-        n_before = sum(p.split(" ")[1] in ("second",) for p in phrases)
+        n_before = sum(p.split(" ")[1] == "second" for p in phrases)
         assert low <= n_after <= high and n_after + n_before == 200, (grammar, n_after, n_before)
 
 

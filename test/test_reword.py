@@ -13,11 +13,9 @@ from training.sim.wording import (GRAMMARS, GROUP, HELDOUT, PARAPHRASE, TRAIN, T
 def _phrases(grammar):
     """Every word list of a grammar as one set of strings."""
     out = set()
-    for field in ("sides", "ordinals", "sizes", "sizes_people", "relations", "templates", "nouns"):
-        for values in getattr(grammar, field).values():
+    for field in ("sides", "ordinals", "ordinals_after", "sizes", "sizes_people", "relations", "templates", "nouns"):
+        for values in (getattr(grammar, field) or {}).values():
             out |= set(values)
-    for values in (grammar.ordinals_after or {}).values():
-        out |= set(values)
     return out | set(grammar.far) | set(grammar.clothing) | set(grammar.vehicle_colour or [])
 
 

@@ -296,6 +296,7 @@ def noun_phrase(p, rng: np.random.Generator, grammar: Grammar = TRAIN, determine
     noun = pick(grammar.nouns[p.noun])
     pre, post = [], []
     if p.ordinal is not None:
+        # a draw only for a share strictly between 0 and 1: TRAIN and HELDOUT keep their random streams (and words)
         after = grammar.ordinal_after >= 1 or (grammar.ordinal_after > 0 and rng.random() < grammar.ordinal_after)
         phrases = (grammar.ordinals_after or grammar.ordinals) if after else grammar.ordinals
         (post if after else pre).append(pick(phrases[p.ordinal]))

@@ -166,6 +166,36 @@ def test_train_rewording_words_a_share_of_the_train_commands_again(sim_dataroot,
         build_dataset({"data": {"dataroot": str(sim_dataroot), "train_rewording": {"fraction": 0.5}}}, "train")
 
 
+def test_train_rewording_each_epoch_draws_new_words_in_every_epoch(sim_dataroot):
+    """each_epoch in data.train_rewording: epoch 0 is the fixed mapping's wording; a later epoch words the commands
+    again (the same tokens, targets and tags), the same way whenever that epoch comes (resume replays it); a mapping
+    without each_epoch keeps its words in every epoch; a non-bool each_epoch is refused."""
+    from training.data.builder import build_dataset
+
+    def train_set(spec):
+        return build_dataset({"data": {"dataroot": str(sim_dataroot), "train_rewording": spec}}, "train")
+
+    fixed, fresh = train_set({"seed": 4}), train_set({"seed": 4, "each_epoch": True})
+    texts = lambda ds: [c.command for c in ds.commands]  # noqa: E731
+    epoch0 = texts(fixed)
+    assert texts(fresh) == epoch0
+    fresh.set_epoch(1)
+    epoch1 = texts(fresh)
+    assert 0.2 < np.mean([a != b for a, b in zip(epoch0, epoch1)]) < 0.9
+    assert [(c.command_token, c.box_token, c.tags) for c in fresh.commands] == \
+        [(c.command_token, c.box_token, c.tags) for c in fixed.commands]
+    fresh.set_epoch(2)
+    assert texts(fresh) != epoch1
+    fresh.set_epoch(0)
+    assert texts(fresh) == epoch0
+    fresh.set_epoch(1)
+    assert texts(fresh) == epoch1
+    fixed.set_epoch(3)
+    assert texts(fixed) == epoch0
+    with pytest.raises(ValueError, match="each_epoch"):
+        train_set({"seed": 4, "each_epoch": "yes"})
+
+
 def test_unknown_names_and_a_list_of_rewordings(sim_dataroot):
     """The unknown-names grammar names every object with an everyday noun that no other grammar uses (the frame and
     modifiers of the training grammar kept); a list in data.train_rewording applies each entry in order, exactly as

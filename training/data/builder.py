@@ -23,7 +23,8 @@ load is the slow part).
       dev_fraction: 0               # > 0: hold out this share of the train file's scenes as split "dev"
       train_rewording: null         # simulated dataroots: {grammar: paraphrase, share: 0.5, seed: 0} words that
                                     # share of the train commands again by a second training grammar (sim/meta.json);
-                                    # a list of such mappings applies each in order
+                                    # a list of such mappings applies each in order; each_epoch: true in one
+                                    # draws its words afresh every epoch (epoch 0 keeps the seed's own draw)
 
 The dev split is how checkpoints are selected without touching val (the split the paper reports). With
 ``data.dev_fraction`` f > 0, ``split("dev")`` is the commands of the train command file on round(f x scenes)
@@ -100,25 +101,38 @@ class Talk2CarNuScenes:
         return ([c for c, s in zip(commands, scenes) if s not in dev],
                 [c for c, s in zip(commands, scenes) if s in dev])
 
-    def reworded(self, commands: list) -> list:
-        """``data.train_rewording`` on the train commands (``training.sim.reword.reword_share``): one mapping of
-        grammar, share, seed, or a list of them applied in order (a later one may word a command again)."""
+    def rewording(self, commands: list):
+        """``data.train_rewording`` on the train commands (``training.sim.reword.reword_share``) as ``epoch ->
+        commands``: one mapping of grammar, share, seed, each_epoch, or a list of them applied in order (a later one
+        may word a command again). A mapping with ``each_epoch: true`` draws its words afresh in every epoch; the
+        others are drawn once."""
         from training.metrics import load_json
         from training.sim.reword import reword_share
 
         spec = self.data_cfg["train_rewording"]
         specs = spec if isinstance(spec, list) else [spec]
         for one in specs:
-            if not isinstance(one, dict) or set(one) - {"grammar", "share", "seed"}:
-                raise ValueError("data.train_rewording must be a mapping of grammar, share, seed (or a list of them), "
-                                 f"got {spec!r}")
+            if not isinstance(one, dict) or set(one) - {"grammar", "share", "seed", "each_epoch"} \
+                    or not isinstance(one.get("each_epoch", False), bool):
+                raise ValueError("data.train_rewording must be a mapping of grammar, share, seed and each_epoch "
+                                 f"(a bool), or a list of them, got {spec!r}")
         sidecar = self.root / "sim" / "meta.json"
         if not sidecar.is_file():
             raise FileNotFoundError(f"{sidecar} is missing: data.train_rewording needs a simulated dataroot")
         programs = load_json(sidecar, "simulator sidecar")["commands"]
-        for one in specs:
-            commands = reword_share(commands, programs, **one)
-        return commands
+        last: dict = {}  # the latest wording, by the epoch each mapping draws for
+
+        def worded_for(epoch: int) -> list:
+            epochs = tuple(epoch if one.get("each_epoch") else 0 for one in specs)
+            if last.get("epochs") != epochs:
+                worded = commands
+                for one, one_epoch in zip(specs, epochs):
+                    args = {k: v for k, v in one.items() if k != "each_epoch"}
+                    worded = reword_share(worded, programs, **args, epoch=one_epoch)
+                last.update(epochs=epochs, commands=worded)
+            return last["commands"]
+
+        return worded_for
 
     def split(self, name: str, commands: str | Path | None = None, augment: bool = False) -> Talk2CarDataset:
         """``train``, ``val``, ``test`` (DATAROOT/talk2car/NAME_commands.json or data.NAME_commands), or ``dev``
@@ -134,8 +148,10 @@ class Talk2CarNuScenes:
             source = held if name == "dev" else kept
             log.info("%s split: %d commands from %s (data.dev_fraction %g, scene-disjoint)", name, len(source),
                      Path(commands) if commands else self.commands_path("train"), self.dev_fraction)
+        rewording = None
         if name == "train" and cfg.get("train_rewording") is not None:
-            source = self.reworded(source if isinstance(source, list) else load_commands(source))
+            source = source if isinstance(source, list) else load_commands(source)
+            rewording = self.rewording(source)
         return Talk2CarDataset(
             self.root, source, version=self.version,
             nusc=self.nusc, front_camera_filter=bool(cfg.get("front_camera_filter", True)),
@@ -143,7 +159,7 @@ class Talk2CarNuScenes:
             augment=call_with_config(GlobalScaleTranslate, "data.augment", **aug_cfg) if aug_cfg else None,
             seed=self.seed if aug_cfg else None, with_all_boxes=bool(cfg.get("all_boxes", False)),
             unique_keyframes=bool(cfg.get("unique_keyframes", False)) and name == "train",
-            paint_points=bool(cfg.get("paint_points", False)))
+            paint_points=bool(cfg.get("paint_points", False)), rewording=rewording)
 
 
 def dev_fraction_of(data_cfg: dict) -> float:

@@ -13,7 +13,7 @@ optionally, one JPEG decode.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
@@ -215,7 +215,9 @@ class Talk2CarDataset(torch.utils.data.Dataset):
     are motion-compensated into the keyframe and a time-lag channel (s) is appended, as CenterPoint
     does (a scene's first frames simply have fewer). ``augment(sample, rng)`` runs in
     ``__getitem__``; with ``seed`` the rng depends only on (seed, epoch, index) — see
-    :meth:`set_epoch` — otherwise it is freshly seeded from the OS on each call.
+    :meth:`set_epoch` — otherwise it is freshly seeded from the OS on each call. ``rewording(epoch)``
+    gives the commands worded for an epoch (``data.train_rewording``): each kept command takes the
+    text of its token, nothing else changes.
 
     For the detector: ``with_all_boxes`` fills ``sample.all_boxes`` / ``all_labels`` with every
     sample_annotation of the keyframe that maps to a super class and has LiDAR points, in the LiDAR
@@ -228,7 +230,8 @@ class Talk2CarDataset(torch.utils.data.Dataset):
                  version: Optional[str] = None, nusc: Optional[NuScenes] = None,
                  front_camera_filter: bool = True, load_image: bool = False, n_sweeps: int = 0,
                  augment: Optional[Augment] = None, seed: Optional[int] = None, with_all_boxes: bool = False,
-                 unique_keyframes: bool = False, paint_points: bool = False):
+                 unique_keyframes: bool = False, paint_points: bool = False,
+                 rewording: Optional[Callable[[int], Sequence[Talk2CarCommand]]] = None):
         if not isinstance(n_sweeps, int) or n_sweeps < 0:
             raise ValueError(f"n_sweeps must be a non-negative int, got {n_sweeps!r}")
         if augment is not None and not callable(augment):
@@ -257,6 +260,9 @@ class Talk2CarDataset(torch.utils.data.Dataset):
         self.augment = augment
         self.seed = seed
         self.epoch = 0
+        self.rewording = rewording
+        if rewording is not None:
+            self._reword(0)
 
         keyframes: dict[str, tuple[_Keyframe, np.ndarray]] = {}
         self._keyframes: list[_Keyframe] = []
@@ -367,8 +373,15 @@ class Talk2CarDataset(torch.utils.data.Dataset):
         return points
 
     def set_epoch(self, epoch: int) -> None:
-        """Reseed the augmentation for a new epoch (only matters when ``seed`` is set)."""
+        """Reseed the augmentation for a new epoch (only matters when ``seed`` is set); with ``rewording``,
+        word the commands for that epoch."""
+        if self.rewording is not None and int(epoch) != self.epoch:
+            self._reword(int(epoch))
         self.epoch = int(epoch)
+
+    def _reword(self, epoch: int) -> None:
+        text = {c.command_token: c.command for c in self.rewording(epoch)}
+        self.commands = [replace(c, command=text[c.command_token]) for c in self.commands]
 
     def _rng(self, index: int) -> np.random.Generator:
         if self.seed is None:

@@ -55,26 +55,29 @@ def reword(commands: dict, programs: dict, grammar: str = "heldout", seed: int =
 
 
 def reword_share(commands: list, programs: dict, grammar: str = "paraphrase", share: float = 0.5,
-                 seed: int = 0) -> list:
+                 seed: int = 0, epoch: int = 0) -> list:
     """``commands`` (``Talk2CarCommand``s of a simulated dataroot) with a ``share`` of them, drawn per command in
     order, worded again by the training grammar ``grammar`` from their programs (``programs``: the sidecar's
     ``commands``): what ``python -m training.sim --train-wording train GRAMMAR`` draws at share 0.5, on the scenes
-    of an existing dataroot (``data.train_rewording``). The held-out grammar is refused: it is for evaluation only."""
+    of an existing dataroot (``data.train_rewording``). The held-out grammar is refused: it is for evaluation only.
+    ``epoch`` > 0 draws other words from (seed, epoch), so that a long schedule need not see one sentence per
+    program in every epoch (``each_epoch`` in ``data.train_rewording``); epoch 0 is the seed's own draw."""
     if grammar not in TRAINING_GRAMMARS:
         raise ValueError(f"data.train_rewording.grammar must be a training grammar {list(TRAINING_GRAMMARS)} (the "
                          f"held-out grammar is for evaluation only), got {grammar!r}")
     if not 0.0 <= float(share) <= 1.0:
         raise ValueError(f"data.train_rewording.share must be in [0, 1], got {share}")
     _require_programs([c.command_token for c in commands], programs, "data.train_rewording")
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed if not epoch else (seed, epoch))
     out = []
     for c in commands:
         if rng.random() < share:
             c = replace(c, command=word(Program.from_dict(programs[c.command_token]["program"]), rng,
                                         GRAMMARS[grammar]))
         out.append(c)
-    log.info("train split: %d of %d commands worded again by the %s grammar (data.train_rewording)",
-             sum(a.command != b.command for a, b in zip(out, commands)), len(out), grammar)
+    log.info("train split: %d of %d commands worded again by the %s grammar (data.train_rewording%s)",
+             sum(a.command != b.command for a, b in zip(out, commands)), len(out), grammar,
+             f", epoch {epoch}" if epoch else "")
     return out
 
 

@@ -41,6 +41,25 @@ evaluate() {  # evaluate NAME SET DATAROOT [COMMANDS]: RUN/SET.json, SET_per_com
     --predictions-out "$run/${set}_predictions.json"
 }
 
+held_out() {  # held_out: HELDOUT=$OUT/heldout, the seed-11 held-out dataroot, and $OUT/heldout_words.json (its
+  HELDOUT="$OUT/heldout"  # commands in the held-out grammar's words), simulated unless they exist
+  [ -f "$HELDOUT/talk2car/val_commands.json" ] || "$PY" -m training.sim --out "$HELDOUT" --seed 11 --train 4 \
+    --val 2000 -q
+  [ -f "$OUT/heldout_words.json" ] || "$PY" -m training.sim.reword --dataroot "$HELDOUT" --split val \
+    --out "$OUT/heldout_words.json"
+}
+
+evaluate_held_out() {  # evaluate_held_out NAME: the held-out dataroot in the training words and in the held-out ones
+  evaluate "$1" heldout "$HELDOUT"
+  evaluate "$1" heldout_words "$HELDOUT" "$OUT/heldout_words.json"
+}
+
+row() {  # row NAME CONFIG [args...]: train on the main job's schedule (STEPS), then the two held-out evaluations
+  local name=$1; shift
+  train "$name" "$@" --set train.steps="$STEPS"
+  evaluate_held_out "$name"
+}
+
 print_cost() {  # print_cost RUN...: training steps, wall and CPU seconds, steps/s per run (training.report cost)
   "$PY" -m training.report cost --runs "$@"
 }

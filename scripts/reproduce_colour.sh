@@ -1,14 +1,16 @@
 #!/usr/bin/env bash
 # The colour analysis ("Colour and the camera branch" in the README and docs/EXPERIMENTS.md: the paper's recipe,
-# mssg_sim, against mssg_img_sim and its variants), after scripts/reproduce_comparison.sh, on its schedule:
+# mssg_sim, against mssg_img_sim and its variants), after the main job, on the comparison's schedule:
 #   bash scripts/reproduce_colour.sh          # D=runs/quickstart/sim MAIN=runs/quickstart OUT=runs/comparison
 # Every run trains STEPS optimizer steps on PROCESSES processes, read from MAIN/schedule.json unless set, as in the
-# comparison, whose held-out dataroot (OUT/heldout) and mssg_sim run (OUT/mssg_sim, the reference row) it reuses;
-# its own runs go to OUT/colour. Trains mssg_img_sim, detector_img_sim and the variants of mssg_img_sim.yaml
-# (resumable), evaluates each on the held-out dataroot with its predictions, and writes OUT/colour/colour.md: the AP
-# table with the paired differences against MSSG and the `color` tag (mssg_img_sim and its train.seed=1 run form one
-# row, mean ± std), the split of the colour commands by whether their first colour word names the target, and where
-# the predictions land. Prints steps, CPU time and steps/s.
+# comparison. Its held-out dataroot (OUT/heldout) and its mssg_sim row (OUT/mssg_sim, the reference row) are the
+# comparison's: reused when scripts/reproduce_comparison.sh made them, else made here by the same commands into the
+# same folders (so the comparison then reuses them). Its own runs go to OUT/colour. Trains mssg_img_sim,
+# detector_img_sim and the variants of mssg_img_sim.yaml (resumable), evaluates each on the held-out dataroot with
+# its predictions, and writes OUT/colour/colour.md: the AP table with the paired differences against MSSG and the
+# `color` tag (mssg_img_sim and its train.seed=1 run form one row, mean ± std), the split of the colour commands by
+# whether their first colour word names the target, and where the predictions land. Prints steps, CPU time and
+# steps/s.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -17,15 +19,14 @@ MAIN="${MAIN:-runs/quickstart}"
 OUT="${OUT:-runs/comparison}"
 PY="${PY:-.venv/bin/python}"
 export HF_HUB_OFFLINE=1
-HELDOUT="$OUT/heldout" MSSG="$OUT/mssg_sim"
-for need in "$HELDOUT/talk2car/val_commands.json" "$MSSG/heldout_predictions.json"; do
-  [ -e "$need" ] || { echo "error: $need is missing: run bash scripts/reproduce_comparison.sh first" >&2; exit 2; }
-done
 source scripts/lib.sh
 main_schedule
+echo "[colour] every run: $STEPS steps on $PROCESSES process(es), dataroot $D, into $OUT/colour"
+held_out
+row mssg_sim mssg_sim.yaml   # the comparison's row of the paper's recipe, trained here when it has not been
+MSSG="$OUT/mssg_sim"
 OUT="$OUT/colour"
 mkdir -p "$OUT"
-echo "[colour] every run: $STEPS steps on $PROCESSES process(es), dataroot $D, into $OUT"
 scheduled() { train "$@" --set train.steps="$STEPS"; }  # scheduled NAME CONFIG [args...]: on the main job's steps
 scheduled mssg_img_sim mssg_img_sim.yaml
 scheduled det_img_sim detector_img_sim.yaml

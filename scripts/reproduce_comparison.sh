@@ -31,7 +31,7 @@ OUT="${OUT:-runs/comparison}"
 PY="${PY:-.venv/bin/python}"
 SEEDS="${SEEDS:-1 2}"
 export HF_HUB_OFFLINE=1
-source scripts/lib.sh   # train, evaluate, print_cost, and the CPU-time print at exit
+source scripts/lib.sh   # held_out, train, row, evaluate, print_cost, and the CPU-time print at exit
 mkdir -p "$OUT"
 
 main_schedule
@@ -41,21 +41,7 @@ echo "[comparison] every run: $STEPS steps on $PROCESSES process(es), dataroot $
   echo "error: the benchmark's real sweep is not found (../shared/data/nuscenes_samples beside the repository," \
     "or set LIDAR_GROUNDING_SAMPLES)" >&2; exit 2; }
 
-HELDOUT="$OUT/heldout"
-[ -f "$HELDOUT/talk2car/val_commands.json" ] || "$PY" -m training.sim --out "$HELDOUT" --seed 11 --train 4 --val 2000 -q
-[ -f "$OUT/heldout_words.json" ] || "$PY" -m training.sim.reword --dataroot "$HELDOUT" --split val \
-  --out "$OUT/heldout_words.json"
-
-evaluate_held_out() {  # evaluate_held_out NAME: the held-out dataroot in the training words and in the held-out ones
-  evaluate "$1" heldout "$HELDOUT"
-  evaluate "$1" heldout_words "$HELDOUT" "$OUT/heldout_words.json"
-}
-
-row() {  # row NAME CONFIG [args...]: train on the main job's schedule, then the two held-out evaluations
-  local name=$1; shift
-  train "$name" "$@" --set train.steps="$STEPS"
-  evaluate_held_out "$name"
-}
+held_out
 
 # The detectors every GBD and +Pre run starts from (Table 4's augmented rows)
 train det_sim detector_sim.yaml --set train.steps="$STEPS"

@@ -1,7 +1,7 @@
-"""scripts/reproduce_comparison.sh's plan (and reproduce_colour.sh's after it), run against a recording stand-in for
-python (PY=...): every run trains the main job's schedule (steps and processes from its schedule.json), the main job's
-own run is a row without being trained twice, a killed run resumes, and a rerun of a finished comparison trains
-nothing.
+"""scripts/reproduce_comparison.sh's plan (and reproduce_colour.sh's, before or after it), run against a recording
+stand-in for python (PY=...): every run trains the main job's schedule (steps and processes from its schedule.json),
+the main job's own run is a row without being trained twice, a killed run resumes, and a rerun of a finished comparison
+trains nothing.
 
 The stand-in writes the files each tool would write (empty JSON objects, a model folder) and logs its arguments;
 ``python -c`` snippets run on the real interpreter, so the script's own schedule and config checks are exercised.
@@ -151,22 +151,32 @@ def test_without_a_main_job_it_says_what_to_run(tmp_path):
     assert done.returncode == 2 and "run bash scripts/quickstart.sh" in done.stderr and not calls
 
 
-def test_the_colour_analysis_trains_the_comparisons_schedule_and_reuses_its_mssg_run(tmp_path):
+@pytest.mark.parametrize("first", ["comparison", "colour"])
+def test_the_colour_analysis_trains_the_comparisons_schedule_and_shares_its_mssg_run(tmp_path, first):
+    """Run after the comparison, the colour analysis reuses its held-out dataroot and mssg_sim row; run first, it
+    makes them itself (the same paths), and the comparison then does not train mssg_sim again."""
     env = _setup(tmp_path)
-    done, _ = _run(env, COLOUR)
-    assert done.returncode == 2 and "run bash scripts/reproduce_comparison.sh first" in done.stderr
-    done, _ = _run(env)
-    assert done.returncode == 0, done.stderr[-2000:]
+    if first == "comparison":
+        done, _ = _run(env)
+        assert done.returncode == 0, done.stderr[-2000:]
     done, calls = _run(env, COLOUR)
     assert done.returncode == 0, done.stderr[-2000:]
     trained = _trained(calls)
-    assert {"mssg_img_sim", "det_img_sim", "colour_img_seed1", "colour_img_no_pixels", "colour_paper_branch",
-            "colour_paper_branch_lr3", "colour_paper_branch_det_image"} == set(trained)   # not mssg_sim again
+    colour_runs = {"mssg_img_sim", "det_img_sim", "colour_img_seed1", "colour_img_no_pixels", "colour_paper_branch",
+                   "colour_paper_branch_lr3", "colour_paper_branch_det_image"}
+    assert set(trained) == (colour_runs if first == "comparison" else colour_runs | {"mssg_sim"})
     for name, call in trained.items():
         argv = call["argv"]
         assert argv[:4] == ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2"], name
-        assert "train.steps=17" in argv and argv[argv.index("--out") + 1].endswith(f"out/colour/{name}"), name
+        where = "out/mssg_sim" if name == "mssg_sim" else f"out/colour/{name}"
+        assert "train.steps=17" in argv and argv[argv.index("--out") + 1].endswith(where), name
+    assert (first == "colour") == any("training.sim" in c["argv"] for c in calls)   # the held-out dataroot
+    assert (tmp_path / "out" / "mssg_sim" / "heldout_predictions.json").is_file()
     report = next(c["argv"] for c in calls if "training.report" in c["argv"] and "--tag" in c["argv"]
                   and "landing" not in c["argv"])
     runs = report[report.index("--runs") + 1:report.index("--eval")]
     assert runs[0].endswith("out/mssg_sim") and runs[1].endswith("out/colour/mssg_img_sim")  # the paired reference
+    if first == "colour":
+        done, calls = _run(env)
+        assert done.returncode == 0, done.stderr[-2000:]
+        assert "mssg_sim" not in _trained(calls) and "mssg_late_sim" in _trained(calls)

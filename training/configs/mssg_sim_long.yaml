@@ -13,6 +13,8 @@
 # (data.train_rewording, stop 28), which the recipe now has: --set model.spatial_prior=null --set
 # model.attributes.label_rule=first --set data.train_rewording=null trains what they trained. With them (stop 29, 2
 # processes, 99 min on a 2-core host): held out 72.8 / 59.1, +1.1 ± 0.9 paired, held-out words 58.4 (0.80x, +6.1).
+# With half the paraphrase grammar's ordinals after the noun (stop 41, 120 min on a slower host at 2.77 steps/s):
+# held out 73.3 / 58.6, every tag >= 50, held-out words 59.9 (0.82x).
 _base_: mssg_paint_sim.yaml
 train:
   steps: 20000

@@ -54,10 +54,11 @@ evaluate_held_out() {  # evaluate_held_out NAME: the held-out dataroot in the tr
   evaluate "$1" heldout_words "$HELDOUT" "$OUT/heldout_words.json"
 }
 
+scheduled() { train "$@" --set train.steps="$STEPS"; }  # scheduled NAME CONFIG [args...]: on the main job's steps
+
 row() {  # row NAME CONFIG [args...]: train on the main job's schedule (STEPS), then the two held-out evaluations
-  local name=$1; shift
-  train "$name" "$@" --set train.steps="$STEPS"
-  evaluate_held_out "$name"
+  scheduled "$@"
+  evaluate_held_out "$1"
 }
 
 print_cost() {  # print_cost RUN...: training steps, wall and CPU seconds, steps/s per run (training.report cost)

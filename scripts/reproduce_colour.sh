@@ -27,7 +27,6 @@ row mssg_sim mssg_sim.yaml   # the comparison's row of the paper's recipe, train
 MSSG="$OUT/mssg_sim"
 OUT="$OUT/colour"
 mkdir -p "$OUT"
-scheduled() { train "$@" --set train.steps="$STEPS"; }  # scheduled NAME CONFIG [args...]: on the main job's steps
 scheduled mssg_img_sim mssg_img_sim.yaml
 scheduled det_img_sim detector_img_sim.yaml
 

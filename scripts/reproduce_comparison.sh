@@ -31,7 +31,7 @@ OUT="${OUT:-runs/comparison}"
 PY="${PY:-.venv/bin/python}"
 SEEDS="${SEEDS:-1 2}"
 export HF_HUB_OFFLINE=1
-source scripts/lib.sh   # held_out, train, row, evaluate, print_cost, and the CPU-time print at exit
+source scripts/lib.sh   # held_out, train, scheduled, row, evaluate, print_cost, and the CPU-time print at exit
 mkdir -p "$OUT"
 
 main_schedule
@@ -44,8 +44,8 @@ echo "[comparison] every run: $STEPS steps on $PROCESSES process(es), dataroot $
 held_out
 
 # The detectors every GBD and +Pre run starts from (Table 4's augmented rows)
-train det_sim detector_sim.yaml --set train.steps="$STEPS"
-train det_img_light detector_img_light_sim.yaml --set train.steps="$STEPS"
+scheduled det_sim detector_sim.yaml
+scheduled det_img_light detector_img_light_sim.yaml
 
 # Table 2: the grounding methods
 row mssg_late_sim mssg_late_sim.yaml
@@ -80,8 +80,8 @@ for s in $SEEDS; do
 done
 
 # Table 4: the detector with and without image features and augmentation (nuScenes mAP / NDS, the devkit's matching)
-train det_sim_noaug detector_sim.yaml --set data.augment=null --set train.steps="$STEPS"
-train det_img_light_noaug detector_img_light_sim.yaml --set data.augment=null --set train.steps="$STEPS"
+scheduled det_sim_noaug detector_sim.yaml --set data.augment=null
+scheduled det_img_light_noaug detector_img_light_sim.yaml --set data.augment=null
 DETECTORS=(det_sim det_sim_noaug det_img_light det_img_light_noaug)
 for det in "${DETECTORS[@]}"; do
   [ -f "$OUT/$det/detection.json" ] || "$PY" -m training.detection_eval --checkpoint "$OUT/$det/model" \

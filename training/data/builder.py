@@ -35,6 +35,7 @@ with the smallest SHA-1 of their scene token, looked up in the nuScenes tables a
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 from pathlib import Path
@@ -120,19 +121,15 @@ class Talk2CarNuScenes:
         if not sidecar.is_file():
             raise FileNotFoundError(f"{sidecar} is missing: data.train_rewording needs a simulated dataroot")
         programs = load_json(sidecar, "simulator sidecar")["commands"]
-        last: dict = {}  # the latest wording, by the epoch each mapping draws for
+        @functools.lru_cache(maxsize=1)  # a fixed mapping's epochs are all 0: its words are drawn once
+        def worded(epochs: tuple) -> list:
+            out = commands
+            for one, one_epoch in zip(specs, epochs):
+                args = {k: v for k, v in one.items() if k != "each_epoch"}
+                out = reword_share(out, programs, **args, epoch=one_epoch)
+            return out
 
-        def worded_for(epoch: int) -> list:
-            epochs = tuple(epoch if one.get("each_epoch") else 0 for one in specs)
-            if last.get("epochs") != epochs:
-                worded = commands
-                for one, one_epoch in zip(specs, epochs):
-                    args = {k: v for k, v in one.items() if k != "each_epoch"}
-                    worded = reword_share(worded, programs, **args, epoch=one_epoch)
-                last.update(epochs=epochs, commands=worded)
-            return last["commands"]
-
-        return worded_for
+        return lambda epoch: worded(tuple(epoch if one.get("each_epoch") else 0 for one in specs))
 
     def split(self, name: str, commands: str | Path | None = None, augment: bool = False) -> Talk2CarDataset:
         """``train``, ``val``, ``test`` (DATAROOT/talk2car/NAME_commands.json or data.NAME_commands), or ``dev``

@@ -15,7 +15,8 @@ from models.boxes import bev_iou_paired, normalize_angle
 from models.heads import CenterGridCoder
 from models.point_encoders import Voxelizer, build_point_encoder
 from models.wsa import WindowAttention
-from training.checkpoint import build_model
+from models.checkpoint import load_model
+from training.checkpoint import build_model, save_model
 from training.losses import (GroundingLoss, gaussian_cell_target, masked_softmax_nll, regression_window,
                              sample_location_mask)
 
@@ -379,6 +380,22 @@ def test_window_attention_masks_padding_and_keeps_windows_apart():
     y[0, 0, 0] += 1.0  # window (0, 0) only
     changed = (attn(y) - out).abs().sum(-1)[0] > 1e-6
     assert changed[:4, :4].all() and not changed[4:, :].any() and not changed[:, 4:].any()
+
+
+@pytest.mark.parametrize("conv", ["depthwise", "full"])
+def test_mix_ffn_weight_has_its_gradients_layout_and_saves(conv, tmp_path):
+    """The conv runs on channels-last memory; a weight in another layout than its gradient makes DDP's reducer copy
+    (and warn) at every step. The weight still saves and loads."""
+    torch.manual_seed(0)
+    cfg = small_config(wsa={"num_heads": 2, "window_size": 3, "mlp_conv": conv})
+    model = build_model(cfg)
+    convs = [m.mlp.conv for m in model.wsa.blocks]
+    for block in model.wsa.blocks:
+        block(torch.randn(2, 5, 4, block.norm1.normalized_shape[0])).sum().backward()
+    assert all(c.weight.grad is not None and c.weight.grad.stride() == c.weight.stride() for c in convs)
+    loaded = load_model(save_model(model, cfg, tmp_path / "ckpt"))
+    for name, value in model.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[name], value, rtol=0, atol=0)
 
 
 # ------------------------------------------------------------------------------------------- gradients

@@ -74,6 +74,8 @@ def test_torchrun_two_cpu_processes(sim_dataroot, tmp_path, grouped):
                 "-m", "training.train"]
     result = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
+    # every gradient matches its parameter's layout, so DDP's reducer copies no bucket view (and says nothing)
+    assert "Grad strides do not match" not in result.stderr, result.stderr[-3000:]
     steps = [r["step"] for r in _records(run, "train")]
     assert steps == [1, 2, 3], f"rank 0 alone logs each step once: {steps}"
     # the world size is part of the recipe, so training.report does not take this run for a one-process one

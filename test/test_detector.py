@@ -348,6 +348,29 @@ def test_proposals_cli_writes_k_boxes_per_command_and_gbd_stays_under_its_upper_
         assert result["bev_ap"][t] <= 100 * bound["ratio"][t] + 1e-9
 
 
+def test_detector_tools_name_a_command_whose_keyframe_the_dataroot_lacks(sim_dataroot, tmp_path, capsys):
+    """A record the dataroot does not have is bad input (exit 2) that names the dataroot and the record, not a
+    KeyError traceback; both detector CLIs load through the same function."""
+    import json
+
+    from training import detection_eval, proposals
+
+    config = {**tiny_config(num_proposals=4), "data": {"front_camera_filter": True}}
+    save_model(build_model(config).eval(), config, tmp_path / "det")
+    commands = json.loads((sim_dataroot / "talk2car" / "val_commands.json").read_text())
+    commands["commands"] = commands["commands"][:1]
+    commands["commands"][0]["sample_token"] = "no-such-sample"
+    (tmp_path / "cmds.json").write_text(json.dumps(commands))
+    common = ["--checkpoint", str(tmp_path / "det"), "--dataroot", str(sim_dataroot), "--quiet"]
+    assert proposals.main([*common, "--commands", str(tmp_path / "cmds.json"), "--out", str(tmp_path / "p.json")]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and str(sim_dataroot) in err and "no-such-sample" in err
+    assert not (tmp_path / "p.json").exists()
+    assert detection_eval.main([*common, "--version", "v9.9-none"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "v9.9-none" in err
+
+
 def test_detector_with_image_branch_reads_the_image_and_round_trips(sim_dataroot, tmp_path):
     """Table 4's detector + Img: the lifted CAM_FRONT map is concatenated before the head (and GBD's RoI
     pooling sees the wider map); without an image the branch gives zeros, as MSSG + Img does."""

@@ -170,12 +170,7 @@ def main(argv=None) -> int:
 def _main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     args = build_parser().parse_args(argv)
-    from training.cli import BadInput
-
-    try:
-        detector, dataset = load_detector_and_dataset(args)
-    except KeyError as e:  # a checkpoint config or dataroot without a record it needs
-        raise BadInput(f"{args.checkpoint} on {args.dataroot}: missing {e}") from e
+    detector, dataset = load_detector_and_dataset(args)
     summary = evaluate_detector(detector, dataset, detector.point_encoder.voxelizer.point_cloud_range,
                                 dataset.front_camera_filter, args.batch_size, args.device, not args.quiet)
     print(format_summary(summary))

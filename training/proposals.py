@@ -77,12 +77,18 @@ def add_detector_data_args(p: argparse.ArgumentParser) -> None:
 
 def load_detector_and_dataset(args, commands: Path | None = None):
     """The checkpoint's detector (a GBD's frozen one) and every command of the split, with the checkpoint's
-    own data settings, no augmentation and no training targets."""
-    config = copy.deepcopy(load_config_of(args.checkpoint))
-    config.setdefault("data", {}).update(all_boxes=False, unique_keyframes=False)
-    detector = detector_of(load_model(args.checkpoint, device=args.device))
-    dataset = build_dataset(config, args.split, commands=commands, augment=False, dataroot=args.dataroot,
-                            version=args.version)
+    own data settings, no augmentation and no training targets. A record missing from the checkpoint's config or
+    the dataroot is bad input (exit 2), named with both paths."""
+    from training.cli import BadInput
+
+    try:
+        config = copy.deepcopy(load_config_of(args.checkpoint))
+        config.setdefault("data", {}).update(all_boxes=False, unique_keyframes=False)
+        detector = detector_of(load_model(args.checkpoint, device=args.device))
+        dataset = build_dataset(config, args.split, commands=commands, augment=False, dataroot=args.dataroot,
+                                version=args.version)
+    except KeyError as e:
+        raise BadInput(f"{args.checkpoint} on {args.dataroot}: missing {e}") from e
     return detector, dataset
 
 
@@ -106,12 +112,7 @@ def main(argv=None) -> int:
 def _main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     args = build_parser().parse_args(argv)
-    from training.cli import BadInput
-
-    try:
-        detector, dataset = load_detector_and_dataset(args, commands=args.commands)
-    except KeyError as e:  # a checkpoint config or dataroot without a record it needs
-        raise BadInput(f"{args.checkpoint} on {args.dataroot}: missing {e}") from e
+    detector, dataset = load_detector_and_dataset(args, commands=args.commands)
     records = proposals_for_dataset(detector, dataset, args.batch_size, args.device, progress=not args.quiet)
     write_json(records, args.out)
     per = [len(r["boxes"]) for r in records]

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from models.layout import channels_last_weight_
 from models.registry import Registry
 
 # depth -> (block type, blocks per stage, standard stage widths)
@@ -78,6 +79,9 @@ class ResNetImageEncoder(nn.Module):
         self.neck = nn.Sequential(nn.Conv2d(self.resnet_config.hidden_sizes[-1], out_channels, 1, bias=False),
                                   nn.BatchNorm2d(out_channels, eps=1e-3), nn.ReLU())
         self.out_channels = int(out_channels)
+        for module in self.modules():  # images reach it channels-last (models/inputs.py): models/layout.py
+            if isinstance(module, nn.Conv2d) and module.kernel_size == (1, 1):
+                channels_last_weight_(module)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         if self.frozen:

@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from models.layout import channels_last_weight_
 from models.registry import Registry
 
 
@@ -57,12 +58,8 @@ class MixFFN(nn.Module):
             raise ValueError(f"wsa.mlp_conv must be 'depthwise' or 'full', got {conv!r}")
         self.fc1 = nn.Linear(dim, hidden)
         self.conv = nn.Conv2d(hidden, hidden, 3, padding=1, groups=hidden if conv == "depthwise" else 1)
-        if conv == "depthwise":
-            # on channels-last input the depthwise weight's gradient has strides (9, 1, 3, 1), its weight (9, 9, 3, 1):
-            # the same memory, yet DDP's reducer copies it at every step and warns "Grad strides do not match".
-            # empty_like gives those strides (contiguous(channels_last) keeps the weight as it is); still contiguous.
-            weight = self.conv.weight.data
-            self.conv.weight.data = torch.empty_like(weight, memory_format=torch.channels_last).copy_(weight)
+        if conv == "depthwise":  # it runs on channels-last memory (forward): see models/layout.py
+            channels_last_weight_(self.conv)
         self.fc2 = nn.Linear(hidden, dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

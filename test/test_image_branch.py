@@ -98,6 +98,29 @@ def test_frozen_encoder_keeps_weights_and_bn_statistics():
     assert all(torch.equal(before[k], v) for k, v in encoder.resnet.state_dict().items())
 
 
+@pytest.mark.parametrize("depth", [18, 50])
+def test_encoder_weights_have_their_gradients_layout_on_a_collated_image(depth):
+    """collate hands the image over channels-last (an HWC uint8 array, permuted), so the 1x1 convs' weight
+    gradients come out channels-last: a weight in another layout makes DDP's reducer copy (and warn) at every step.
+    Only the strides differ (models/layout.py): output and gradients equal those of the default layout."""
+    image = torch.randint(0, 256, (2, HEIGHT, WIDTH, 3), dtype=torch.uint8).float().div_(255.0).permute(0, 3, 1, 2)
+    runs = []
+    for default_layout in (False, True):
+        torch.manual_seed(0)
+        encoder = ResNetImageEncoder(depth=depth, width=0.125, num_stages=3, input_scale=0.5, out_channels=8).train()
+        if default_layout:
+            for p in encoder.parameters():
+                p.data = torch.empty_like(p, memory_format=torch.contiguous_format).copy_(p)
+        out = encoder(image)
+        out.square().mean().backward()
+        runs.append((out, {n: p for n, p in encoder.named_parameters()}))
+    (out, params), (default_out, default_params) = runs
+    assert not [n for n, p in params.items() if p.grad.stride() != p.stride()]
+    assert [n for n, p in default_params.items() if p.grad.stride() != p.stride()]  # what the layout is there for
+    assert torch.equal(out, default_out)
+    assert all(torch.equal(p.grad, default_params[n].grad) for n, p in params.items())
+
+
 # ----------------------------------------------------------------------------------------- lifting geometry
 
 

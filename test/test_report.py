@@ -243,4 +243,5 @@ def test_colour_and_landing_subcommands_on_a_simulated_dataroot(sim_dataroot, tm
     assert main(["landing", "--dataroot", str(sim_dataroot), "--runs", str(run), str(far), "--tag", ""]) == 0
     out = capsys.readouterr().out
     assert f"| {LANDING[0]} | 100.0 % | 0.0 % |" in out and f"| {LANDING[3]} | 0.0 % | 100.0 % |" in out
+    assert "| MSSG (gt) | MSSG (far) |" in out, "two runs of one method are told apart by their folders"
     assert main(["landing", "--dataroot", str(tmp_path), "--runs", str(run)]) == 2, "not a simulated dataroot"

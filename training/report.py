@@ -126,6 +126,11 @@ def seed_free_key(config: dict) -> str:
     return json.dumps(c, sort_keys=True)
 
 
+def distinct_labels(labels: list[str], folders: list[str]) -> list[str]:
+    """Two variants of one method are named by their (first) run's folder, so no two rows or columns read alike."""
+    return [f"{label} ({folder})" if labels.count(label) > 1 else label for label, folder in zip(labels, folders)]
+
+
 def group_runs(runs: list[dict]) -> list[dict]:
     """Runs that differ only in train.seed -> one group ``{"label", "runs", "seeds"}``, in the paper's row order."""
     groups: dict[str, dict] = {}
@@ -139,12 +144,11 @@ def group_runs(runs: list[dict]) -> list[dict]:
                              f"same config with the same train.seed {r['seed']}: pass one of them")
         g["runs"].append(r)
     out = list(groups.values())
-    labels = [g["label"] for g in out]
     for g in out:
         g["runs"].sort(key=lambda r: r["seed"])
         g["seeds"] = [r["seed"] for r in g["runs"]]
-        if labels.count(g["label"]) > 1:  # two variants of one method: name them by their first run's folder
-            g["label"] = f"{g['label']} ({g['runs'][0]['folder']})"
+    for g, label in zip(out, distinct_labels([g["label"] for g in out], [g["runs"][0]["folder"] for g in out])):
+        g["label"] = label
     out.sort(key=lambda g: (ROW_ORDER.index(g["label"].split(" ")[0]) if g["label"].split(" ")[0] in ROW_ORDER
                             else len(ROW_ORDER), g["label"]))
     return out
@@ -597,14 +601,15 @@ def _main(argv=None) -> int:
             split_of = colour_groups(args.dataroot, args.commands, args.split)
             _write(colours_table(groups, args.eval_name, split_of), args.out)
         else:
-            labels, counts = [], []
+            labels, folders, counts = [], [], []
             for run in args.runs:
                 r = read_run(run, [])
                 predictions = load_json(Path(run) / args.predictions, "predictions")
                 labels.append(r["label"] or r["config_name"])
+                folders.append(r["folder"])
                 counts.append(landing_counts(args.dataroot, predictions, args.commands, args.split, args.tag or None,
                                              args.radius))
-            _write(landing_table(labels, counts, args.tag or None, args.radius), args.out)
+            _write(landing_table(distinct_labels(labels, folders), counts, args.tag or None, args.radius), args.out)
         return 0
     parser = _tables_parser()
     args = parser.parse_args(argv)

@@ -13,9 +13,9 @@ gets no row for it and a note under ``skipped``. Each row has ``backend``, ``gfl
 with the command's text features cached, counted with torch's FlopCounterMode on the real frame, model only;
 ``gflop_text`` the text encoder's, once per command), ``text_ms`` (the text encoder, once per command) and
 ``ms_median_text_per_cloud`` (the text encoder run again for every cloud, as before the text cache). The JSON's
-``machine.matmul_gflops`` is a 2048x2048 fp32 matmul on the same threads, measured in the same run before the
-rows (``machine.matmul_gflops_after``: after them), so ``pct_of_matmul`` = gflop / s / matmul_gflops compares
-rows across machines and load.
+``machine.matmul_gflops`` is a 2048x2048 fp32 matmul on the same threads (``training.machine.matmul_gflops``, the
+median of 10), measured in the same run before the rows (``machine.matmul_gflops_after``: after them), so
+``pct_of_matmul`` = gflop / s / matmul_gflops compares rows across machines and load.
 
 Each row runs in its own subprocess (so peak RSS is that model's, not the sum), with 2 threads, on the
 34,688-point LIDAR_TOP sweep in ../shared/data/nuscenes_samples (override with LIDAR_GROUNDING_SAMPLES).
@@ -248,22 +248,6 @@ def machine_info(threads: int) -> dict:
     return info
 
 
-def matmul_gflops(threads: int, size: int = 2048, reps: int = 10) -> float:
-    """GFLOP/s of a size x size fp32 matmul on ``threads`` torch threads (median of ``reps`` after warm-up)."""
-    import torch
-
-    torch.set_num_threads(threads)
-    a, b = torch.randn(size, size), torch.randn(size, size)
-    for _ in range(3):
-        a @ b
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        a @ b
-        times.append(time.perf_counter() - t0)
-    return 2.0 * size ** 3 / float(np.median(times)) / 1e9
-
-
 def format_table(rows: list[dict]) -> str:
     head = (f"{'name':<28} {'backend':<12} {'ms_median':>10} {'ms_p90':>9} {'peak_rss_mb':>12} {'gflop':>7} "
             f"{'%matmul':>8} {'points':>8}")
@@ -399,7 +383,8 @@ def _main(argv=None) -> int:
     p.add_argument("--_matmul", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args._matmul:
-        print(json.dumps({"gflops": matmul_gflops(args.threads)}))
+        from training.machine import matmul_gflops
+        print(json.dumps({"gflops": matmul_gflops(threads=args.threads, statistic="median", warmups=3)}))
         return 0
     if args._prepare:
         config, checkpoint, out_dir, *backends = args._prepare

@@ -71,9 +71,11 @@ def make_fixtures(folder: Path = FIXTURES) -> None:
         else:  # a run without a held-out evaluation copies its val one, so that every run has both sets
             shutil.copyfile(run / "val.json", run / "heldout.json")
         (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in [
+            {"type": "machine", "step": 0, "matmul_gflops": 50.0, "threads": 1, "world_size": 2},
             {"type": "train", "step": 10, "elapsed_s": 5.0, "cpu_s": 9.0},
             {"type": "train", "step": 20, "elapsed_s": 10.0, "cpu_s": 18.0},
-            {"type": "train", "step": 11, "elapsed_s": 1.0, "cpu_s": 2.0},   # --resume from step 10
+            {"type": "machine", "step": 10, "matmul_gflops": 40.0, "threads": 1, "world_size": 2},  # --resume
+            {"type": "train", "step": 11, "elapsed_s": 1.0, "cpu_s": 2.0},
             {"type": "train", "step": 30, "elapsed_s": 10.0, "cpu_s": 20.0}]))
     sweep = folder / "gamma"
     sweep.mkdir()
@@ -147,13 +149,13 @@ def test_sweep_lists_every_swept_value_and_cost_sums_resumed_segments():
     assert "| 0.1 | 37.5 |" in text and "| 0.4 | not finished |" in text and "| 1.0 | 37.5 |" in text
     cost = training_cost(FIXTURES / "mssg_s0")
     assert cost["steps"] == 30 and cost["wall_s"] == 20.0 and cost["cpu_s"] == 38.0
-    assert cost["steps_per_s"] == 30 / 20.0
+    assert cost["steps_per_s"] == 30 / 20.0 and cost["matmul_gflops"] == [50.0, 40.0]  # each segment's reference
 
 
 def test_cost_subcommand_and_bad_input(tmp_path, capsys):
     assert main(["cost", "--runs", str(FIXTURES / "mssg_s0"), str(FIXTURES / "img_s0")]) == 0
     out = capsys.readouterr().out
-    assert "| total | | 40 | 76 | |" in out and "steps/s" in out
+    assert "| total | | 40 | 76 | | |" in out and "steps/s" in out and "| 1.50 | 50.0 / 40.0 |" in out
     assert main(["--runs", str(tmp_path)]) == 2, "a folder without config.json is bad input"
     assert main(["--runs", str(FIXTURES / "mssg_s0"), "--eval", "missing.json"]) == 2
 

@@ -59,6 +59,10 @@ def test_resume_after_kill_continues_at_the_saved_step(sim_dataroot, tmp_path):
         kept = [r for r in first_run if r["step"] <= saved_step] + records[steps.index(killed_at) + 1:]
         assert records[-1]["num_skipped_total"] == sum(r["num_skipped"] for r in kept) > 0
     assert _records(run, "eval")[-1]["step"] == 12
+    # each segment measures the speed reference its steps/s are read with (training.report cost)
+    machine = _records(run, "machine")
+    assert [r["step"] for r in machine] == [0, resumed[0] - 1], machine
+    assert all(r["matmul_gflops"] > 0 and r["threads"] == 1 and r["world_size"] == 1 for r in machine)
     model = load_model(run / "model")
     assert sum(p.numel() for p in model.parameters()) > 0
     assert not list(run.rglob("*.pt")) and not list(run.rglob("*.pkl")), "no pickle checkpoints"
@@ -78,6 +82,7 @@ def test_torchrun_two_cpu_processes(sim_dataroot, tmp_path, grouped):
     assert "Grad strides do not match" not in result.stderr, result.stderr[-3000:]
     steps = [r["step"] for r in _records(run, "train")]
     assert steps == [1, 2, 3], f"rank 0 alone logs each step once: {steps}"
+    assert [(r["step"], r["world_size"]) for r in _records(run, "machine")] == [(0, 2)]
     # the world size is part of the recipe, so training.report does not take this run for a one-process one
     assert json.loads((run / "config.json").read_text())["provenance"]["world_size"] == 2
     assert (run / "model" / "model.safetensors").is_file() and (run / "last" / "training_state.json").is_file()

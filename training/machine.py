@@ -23,7 +23,8 @@ def matmul_gflops(size: int = 2048, repeats: int = 10, threads: int | None = Non
     if threads:
         torch.set_num_threads(threads)
     try:
-        a, b = torch.randn(size, size), torch.randn(size, size)
+        generator = torch.Generator().manual_seed(0)  # draws nothing from the global RNG: a training run can measure
+        a, b = torch.randn(size, size, generator=generator), torch.randn(size, size, generator=generator)
         for _ in range(warmups):  # allocation and the BLAS thread pool
             a @ b
         times = []

@@ -28,7 +28,8 @@ Tables (markdown, printed and written to --out):
 
 Subcommands:
 - ``cost``: per run, the optimizer steps, wall and CPU seconds of training, and steps/s (from metrics.jsonl,
-  summed over --resume segments); the reproduce scripts print it at their end.
+  summed over --resume segments) beside the matmul GFLOP/s each segment measured at its start; the reproduce
+  scripts print it at their end.
 - ``colours``: on a simulated dataroot (``DATAROOT/sim/meta.json`` holds every object's colour), BEV AP@A of the
   ``color`` commands split by whether the command's first colour word is the target's colour or another
   object's.
@@ -340,27 +341,33 @@ def training_cost(run: Path) -> dict:
     """Steps, wall and CPU seconds of a run's training, summed over its --resume segments (each restarts its clock
     at 0). steps/s = the final step / the summed wall time: exact for an uninterrupted run; after a resume the
     replayed steps count once and their time twice."""
-    records = [r for r in _metrics_records(Path(run)) if r.get("type") == "train"]
+    every = _metrics_records(Path(run))
+    records = [r for r in every if r.get("type") == "train"]
+    gflops = [r["matmul_gflops"] for r in every if r.get("type") == "machine"]  # one per segment (none in older runs)
     wall = cpu = 0.0
     for prev, r in zip(records, records[1:] + [None]):
         if r is None or r.get("elapsed_s", 0.0) < prev.get("elapsed_s", 0.0) or r["step"] <= prev["step"]:
             wall, cpu = wall + prev.get("elapsed_s", 0.0), cpu + prev.get("cpu_s", 0.0)  # the end of a segment
     steps = records[-1]["step"] if records else 0
     return {"run": str(run), "steps": steps, "wall_s": wall, "cpu_s": cpu,
-            "steps_per_s": steps / wall if wall > 0 else math.nan}
+            "steps_per_s": steps / wall if wall > 0 else math.nan, "matmul_gflops": gflops}
 
 
 def cost_table(runs) -> str:
-    lines = ["| run | steps | wall s | CPU s | steps/s |", "|---|---:|---:|---:|---:|"]
+    lines = ["| run | steps | wall s | CPU s | steps/s | matmul GFLOP/s |", "|---|---:|---:|---:|---:|---:|"]
     total_wall = total_cpu = 0.0
     for run in runs:
         c = training_cost(run)
         total_wall, total_cpu = total_wall + c["wall_s"], total_cpu + c["cpu_s"]
-        lines.append(f"| `{c['run']}` | {c['steps']} | {c['wall_s']:.0f} | {c['cpu_s']:.0f} | {c['steps_per_s']:.2f} |")
-    lines.append(f"| total | | {total_wall:.0f} | {total_cpu:.0f} | |")
+        gflops = " / ".join(f"{g:.1f}" for g in c["matmul_gflops"]) or "-"
+        lines.append(f"| `{c['run']}` | {c['steps']} | {c['wall_s']:.0f} | {c['cpu_s']:.0f} | {c['steps_per_s']:.2f} "
+                     f"| {gflops} |")
+    lines.append(f"| total | | {total_wall:.0f} | {total_cpu:.0f} | | |")
     return "\n".join(lines) + ("\n\nTraining only (from metrics.jsonl, up to the last logged step; evaluation not "
                                "included). CPU s is the training's CPU time (all its threads; under torchrun, "
-                               "all its ranks).")
+                               "all its ranks). matmul GFLOP/s: a 2048^2 fp32 matmul on each process's threads "
+                               "at the start of each --resume segment, the mean over processes (- for a run "
+                               "that predates it): the reference its steps/s holds with.")
 
 
 # -------------------------------------------------------------------------------------- simulated-data analyses

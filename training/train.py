@@ -3,7 +3,8 @@
     python -m training.train --config mssg_sim.yaml --out runs/mssg
     torchrun --nproc_per_node=2 -m training.train --config mssg_sim.yaml --out runs/mssg
 
-Writes RUN/metrics.jsonl (one JSON record per log step and per evaluation), RUN/model/ (config.json +
+Writes RUN/metrics.jsonl (one JSON record per log step and per evaluation, and at the start of each --resume segment a
+``machine`` record: the 2048^2 matmul GFLOP/s its steps/s are to be read with), RUN/model/ (config.json +
 model.safetensors: the last checkpoint, or with ``data.dev_fraction`` the best by BEV AP@A on the dev split,
 scene-disjoint from train and never val) and RUN/last/ (the latest checkpoint plus optimizer/scheduler/step
 state, so --resume continues at the step where a killed run stopped). Once RUN/model is fixed it is evaluated
@@ -34,6 +35,7 @@ from training.config import load_config
 from training.data.builder import build_training_splits
 from training.data.grouped import grouped_epoch_batches, keyframe_groups, load_group
 from training.inference import predict_dataset
+from training.machine import matmul_gflops
 from training.metrics import format_tables, per_command_results, summarize, write_json
 
 log = logging.getLogger("training.train")
@@ -346,6 +348,10 @@ def train(args) -> dict:
 
     model.train()
     start_epoch = step // steps_per_epoch
+    # the speed reference of this segment's steps/s, measured by every rank on its threads (training.report cost)
+    gflops = dist_utils.all_reduce_mean(matmul_gflops(repeats=3, threads=torch.get_num_threads()), info, device)
+    metrics.write({"type": "machine", "step": step, "matmul_gflops": round(gflops, 1),
+                   "threads": torch.get_num_threads(), "world_size": info.world_size})
     bar = tqdm(total=total_steps, initial=step, desc="train", unit="step", disable=not progress, dynamic_ncols=True)
     t0, c0 = time.time(), time.process_time()  # cpu_s: this process's CPU time, comparable on a shared machine
     result: dict = {}

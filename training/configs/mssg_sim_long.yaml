@@ -15,7 +15,16 @@
 # processes, 99 min on a 2-core host): held out 72.8 / 59.1, +1.1 ± 0.9 paired, held-out words 58.4 (0.80x, +6.1).
 # With half the paraphrase grammar's ordinals after the noun (stop 41, 120 min on a slower host at 2.77 steps/s):
 # held out 73.3 / 58.6, every tag >= 50, held-out words 59.9 (0.82x).
+# Since stop 44 every train command is worded afresh in each epoch (the training grammar, then half of them the
+# paraphrase grammar: data.train_rewording below), so 10 epochs see 10 wordings of a program instead of one: paired
+# against stop 41's run on its dataroot, dev -0.8 +- 0.8, dev words +1.4 +- 0.9 (chosen on dev; held out 74.2, +0.9 +-
+# 0.8, held-out words 61.4, +1.6 +- 0.9, 0.83x). --set 'data.train_rewording={grammar: paraphrase, share: 0.5, seed:
+# 0}' trains stop 41's recipe.
 _base_: mssg_paint_sim.yaml
+data:
+  train_rewording:
+    - {grammar: train, share: 1.0, seed: 1, each_epoch: true}
+    - {grammar: paraphrase, share: 0.5, seed: 0, each_epoch: true}
 train:
   steps: 20000
   save_every_steps: 500

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from training.metrics import summarize
-from training.report import group_runs, main, mean_std, paired, read_run, seed_free_key, training_cost
+from training.report import distinct_labels, group_runs, main, mean_std, paired, read_run, seed_free_key, training_cost
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "report"
 TOKENS = [f"c{i}" for i in range(8)]
@@ -142,6 +142,11 @@ def test_paired_difference_and_standard_error_from_per_command_rows():
     assert "| GBD-GRU | - |" in text and "| GBD-GRU | 1 (0) | 25.0 |" in text
     one = {"a": {("bev", "A"): 1.0}, "b": {("bev", "A"): 0.0}}
     assert paired(one, one)["diff"] == 0.0 and paired(one, one, tokens=["zzz"]) is None
+
+
+def test_two_variants_whose_folders_share_a_name_are_told_apart_by_their_paths():
+    labels = distinct_labels(["MSSG", "MSSG", "GBD-GRU", "MSSG"], ["/a/long41/run", "/a/long42/run", "/b/run", "/c/s0"])
+    assert labels == ["MSSG (long41/run)", "MSSG (long42/run)", "GBD-GRU", "MSSG (s0)"]
 
 
 def test_sweep_lists_every_swept_value_and_cost_sums_resumed_segments():

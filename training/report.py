@@ -106,7 +106,7 @@ def read_eval(run: Path, name: str) -> dict:
 def read_run(run: Path, eval_names) -> dict:
     run = Path(run)
     config = load_json(run / "config.json", "run config")
-    return {"run": str(run), "folder": run.name, "config": config, "label": method_name(config),
+    return {"run": str(run), "config": config, "label": method_name(config),
             "config_name": config.get("name", run.name), "seed": int(config.get("train", {}).get("seed", 0)),
             "evals": {name: read_eval(run, name) for name in eval_names}}
 
@@ -127,9 +127,19 @@ def seed_free_key(config: dict) -> str:
     return json.dumps(c, sort_keys=True)
 
 
-def distinct_labels(labels: list[str], folders: list[str]) -> list[str]:
-    """Two variants of one method are named by their (first) run's folder, so no two rows or columns read alike."""
-    return [f"{label} ({folder})" if labels.count(label) > 1 else label for label, folder in zip(labels, folders)]
+def distinct_labels(labels: list[str], runs: list[str]) -> list[str]:
+    """Two variants of one method are named by their (first) run's folder, so no two rows or columns read alike;
+    by as many of its path's last parts as tell them apart when the folders share a name (long41/run, long42/run)."""
+    out = []
+    for label, run in zip(labels, runs):
+        others = [Path(r).parts for l, r in zip(labels, runs) if l == label and r != run]
+        if not others:
+            out.append(label)
+            continue
+        parts = Path(run).parts
+        k = next((k for k in range(1, len(parts)) if all(o[-k:] != parts[-k:] for o in others)), len(parts))
+        out.append(f"{label} ({'/'.join(parts[-k:])})")
+    return out
 
 
 def group_runs(runs: list[dict]) -> list[dict]:
@@ -148,7 +158,7 @@ def group_runs(runs: list[dict]) -> list[dict]:
     for g in out:
         g["runs"].sort(key=lambda r: r["seed"])
         g["seeds"] = [r["seed"] for r in g["runs"]]
-    for g, label in zip(out, distinct_labels([g["label"] for g in out], [g["runs"][0]["folder"] for g in out])):
+    for g, label in zip(out, distinct_labels([g["label"] for g in out], [g["runs"][0]["run"] for g in out])):
         g["label"] = label
     out.sort(key=lambda g: (ROW_ORDER.index(g["label"].split(" ")[0]) if g["label"].split(" ")[0] in ROW_ORDER
                             else len(ROW_ORDER), g["label"]))
@@ -608,15 +618,15 @@ def _main(argv=None) -> int:
             split_of = colour_groups(args.dataroot, args.commands, args.split)
             _write(colours_table(groups, args.eval_name, split_of), args.out)
         else:
-            labels, folders, counts = [], [], []
+            labels, paths, counts = [], [], []
             for run in args.runs:
                 r = read_run(run, [])
                 predictions = load_json(Path(run) / args.predictions, "predictions")
                 labels.append(r["label"] or r["config_name"])
-                folders.append(r["folder"])
+                paths.append(r["run"])
                 counts.append(landing_counts(args.dataroot, predictions, args.commands, args.split, args.tag or None,
                                              args.radius))
-            _write(landing_table(distinct_labels(labels, folders), counts, args.tag or None, args.radius), args.out)
+            _write(landing_table(distinct_labels(labels, paths), counts, args.tag or None, args.radius), args.out)
         return 0
     parser = _tables_parser()
     args = parser.parse_args(argv)

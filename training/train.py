@@ -3,12 +3,12 @@
     python -m training.train --config mssg_sim.yaml --out runs/mssg
     torchrun --nproc_per_node=2 -m training.train --config mssg_sim.yaml --out runs/mssg
 
-Writes RUN/metrics.jsonl (one JSON record per log step and per evaluation, and at the start of each --resume segment a
-``machine`` record: the 2048^2 matmul GFLOP/s its steps/s are to be read with), RUN/model/ (config.json +
-model.safetensors: the last checkpoint, or with ``data.dev_fraction`` the best by BEV AP@A on the dev split,
-scene-disjoint from train and never val) and RUN/last/ (the latest checkpoint plus optimizer/scheduler/step
-state, so --resume continues at the step where a killed run stopped). Once RUN/model is fixed it is evaluated
-on val, once: the last ``eval`` record (``"split": "val"``), RUN/val.json (as training.evaluate --json writes it),
+Writes RUN/metrics.jsonl (one JSON record per log step and per evaluation, and before the first step of the run and
+of each --resume a ``machine`` record: the 2048^2 matmul GFLOP/s its steps/s are to be read with), RUN/model/
+(config.json + model.safetensors: the last checkpoint, or with ``data.dev_fraction`` the best by BEV AP@A on the dev
+split, scene-disjoint from train and never val) and RUN/last/ (the latest checkpoint plus optimizer/scheduler/step
+state, so --resume continues at the step where a killed run stopped). Once RUN/model is fixed it is evaluated on
+val, once: the last ``eval`` record (``"split": "val"``), RUN/val.json (as training.evaluate --json writes it),
 RUN/val_per_command.json (as its --per-command-out writes it) and RUN/val_predictions.json. Periodic evaluations
 (``train.eval_every_epochs``) run on dev and need ``data.dev_fraction``.
 """

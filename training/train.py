@@ -348,8 +348,8 @@ def train(args) -> dict:
 
     model.train()
     start_epoch = step // steps_per_epoch
-    # the speed reference of this segment's steps/s, measured by every rank on its threads (training.report cost)
-    gflops = dist_utils.all_reduce_mean(matmul_gflops(repeats=3, threads=torch.get_num_threads()), info, device)
+    # the speed reference of this segment's steps/s, measured by every rank on its own threads (training.report cost)
+    gflops = dist_utils.all_reduce_mean(matmul_gflops(repeats=3), info, device)
     metrics.write({"type": "machine", "step": step, "matmul_gflops": round(gflops, 1),
                    "threads": torch.get_num_threads(), "world_size": info.world_size})
     bar = tqdm(total=total_steps, initial=step, desc="train", unit="step", disable=not progress, dynamic_ncols=True)
